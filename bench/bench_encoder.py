@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import time
 
 import torch
@@ -33,19 +34,29 @@ def resnet18_flops(size: int = 60) -> int:
     return counter.get_total_flops()
 
 
-def run() -> list[Figure]:
-    from pih.policies.encoders import random_encoder  # the encoder the study uses
-
-    encoder = random_encoder(0).eval()
-    images = torch.randint(0, 256, (64, 60, 60, 3), dtype=torch.uint8)
+def extraction_rate(fn, images: torch.Tensor, rounds: int = 5, repeats: int = 2) -> float:
+    """Best images/s of ``fn`` over ``rounds`` rounds of ``repeats`` calls on ``images``."""
     with torch.inference_mode():
-        encoder(images)
+        fn(images)
         best = 0.0
-        for _ in range(5):
+        for _ in range(rounds):
             start = time.perf_counter()
-            for _ in range(4):
-                encoder(images)
-            best = max(best, 4 * len(images) / (time.perf_counter() - start))
+            for _ in range(repeats):
+                fn(images)
+            best = max(best, repeats * len(images) / (time.perf_counter() - start))
+    return best
+
+
+def run() -> list[Figure]:
+    from pih.data.features import compute_image_features
+    from pih.policies.encoders import inference_encoder, random_encoder  # what the study uses
+
+    batch = inspect.signature(compute_image_features).parameters["batch_size"].default
+    encoder = random_encoder(0).eval()
+    fast, path = inference_encoder(encoder)
+    images = torch.randint(0, 256, (batch, 60, 60, 3), dtype=torch.uint8)
+    eager = extraction_rate(encoder, images)
+    best = extraction_rate(fast, images)
     gflops = matmul_gflops()
     flops = resnet18_flops()
     ideal = gflops * 1e9 / flops
@@ -53,6 +64,9 @@ def run() -> list[Figure]:
     return [
         Figure("dense matmul fp32, all threads", gflops, "GFLOP/s"),
         Figure("ResNet18 60x60 forward", flops / 1e9, "GFLOP/image"),
-        Figure("feature extraction, batch 64", best, "images/s", note=f"FLOP-limited ideal {ideal:.0f} images/s"),
+        Figure(f"feature extraction, eager PyTorch, batch {batch}", eager, "images/s",
+               note=f"fraction of ideal {eager / ideal:.2f}"),
+        Figure(f"feature extraction, pih's path ({path}), batch {batch}", best, "images/s",
+               note=f"FLOP-limited ideal {ideal:.0f} images/s; {best / eager:.2f}x eager"),
         Figure("feature extraction, fraction of ideal", fraction, "fraction", ">= 0.6", fraction >= 0.6),
     ]

@@ -4,24 +4,22 @@ A real checkpoint (``resnet+ee+ft-feat``, the widest controller: ResNet18 plus t
 feature MLP; 5 expert demos, one epoch, ``random`` encoder weights: latency does not depend on
 the weights) is timed on its recorded observations, >= 1000 calls per path after a warm-up:
 
-- eager PyTorch: ``Policy.select_action`` (``torch.inference_mode`` inside), one torch thread;
-- the same with the module in ``channels_last`` (the HWC camera image permuted to NCHW already
-  has channels-last strides, so with NCHW weights oneDNN reorders every conv's weights on every
-  call; channels-last weights avoid it and give the same actions), and traced + frozen with
-  ``torch.jit`` (conv/batch-norm folding, ``optimize_for_inference``);
+- eager PyTorch: ``Policy.select_action`` (``torch.inference_mode``, weights in ``channels_last``
+  as ``Policy.load`` leaves them), on one torch thread and on every core;
+- traced + frozen with ``torch.jit`` (conv/batch-norm folding, ``optimize_for_inference``: the
+  path that wins for batched feature extraction, slower at batch 1);
 - ONNX Runtime: ``pih.export.OnnxPolicy.select_action`` on the file ``pih export`` writes, graph
-  optimisation ``all``, 1 intra-op thread (the deployment default);
+  optimisation ``all``, on one intra-op thread and on every core (``OnnxPolicy``'s default, the
+  deployment path whose figures are checked against the targets);
 - ``torch.compile`` (of the channels_last module) only with ``PIH_BENCH_COMPILE=1``: 15 s to
   minutes of compilation on 2 cores, and it was not faster than channels_last alone here.
 
-The one-thread paths are timed interleaved (call i of every path back to back), so a shared
-machine's load hits them alike and their ratios hold even when the absolute numbers are noisy.
-Two-thread paths (torch's default here, ONNX Runtime with 2 threads) follow in their own blocks.
-A last figure is the FLOP bound: ResNet18's forward at the one-thread dense matmul rate.
-Every path must give the eager actions to 1e-5 m before it is timed. Besides the wall time
-(the figure), each call's CPU time (``time.thread_time``) is noted: for one-thread paths it
-leaves out the time the call waited for a core (on a shared VM it is still inflated by the
-neighbours' use of caches and of the host).
+Timing runs in rounds: each round times every path for a block of consecutive calls, so each
+path runs warm (its weights in cache, as in a control loop that calls one policy) while a shared
+machine's load drift hits all paths alike. Every path must give the eager actions to 1e-5 m
+before it is timed. Besides the wall time (the figure), each call's CPU time
+(``time.thread_time``, the calling thread only) is noted. A last figure is the FLOP bound:
+ResNet18's forward at the one-thread dense matmul rate.
 """
 
 from __future__ import annotations
@@ -42,15 +40,15 @@ from common import Figure, load_average, percentiles_ms, temporary_cache, tiny_c
 
 CONTROLLER = "resnet+ee+ft-feat"
 CALLS = 1000
-EAGER_TWO_THREAD_CALLS = 200
-"""Eager PyTorch on 2 threads is context only (on a loaded 2-core machine it takes ~0.25 s a call)."""
+BLOCK = 100
+"""Consecutive calls of one path per round (``CALLS / BLOCK`` rounds)."""
 WARMUP = 50
 TOLERANCE = 1e-5
 P50_TARGET_MS, P99_TARGET_MS = 2.0, 5.0
 
-EAGER = "eager PyTorch (Policy.select_action)"
-ORT_ONE = "ONNX Runtime, 1 thread (OnnxPolicy)"
-ORT_TWO = "ONNX Runtime, 2 threads"
+EAGER = "eager PyTorch (Policy.select_action), 1 thread"
+ORT_ONE = "ONNX Runtime, 1 thread"
+ORT_ALL = "ONNX Runtime, all cores (OnnxPolicy default)"
 
 Obs = Mapping[str, np.ndarray]
 Act = Callable[[Obs], np.ndarray]
@@ -90,15 +88,17 @@ def jit_frozen(policy, row: Obs) -> torch.nn.Module:
         return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
 
-def one_thread_paths(policy, onnx_path: Path, rows: list) -> dict[str, Act]:
-    from pih.export import OnnxPolicy
+def paths(policy, onnx_path: Path, rows: list) -> dict[str, tuple[int, Act]]:
+    """Every timed path as ``name -> (torch threads, act)``."""
+    from pih.export import OnnxPolicy, deployment_threads
 
-    channels_last = copy.deepcopy(policy.module).to(memory_format=torch.channels_last)
+    cores = deployment_threads()
     return {
-        EAGER: policy.select_action,
-        "PyTorch channels_last": _torch_path(policy, channels_last),
-        "PyTorch jit trace+freeze": _torch_path(policy, jit_frozen(policy, rows[0])),
-        ORT_ONE: OnnxPolicy(onnx_path, threads=1).select_action,
+        EAGER: (1, policy.select_action),
+        f"eager PyTorch, {cores} torch threads": (cores, policy.select_action),
+        "PyTorch jit trace+freeze, 1 thread": (1, _torch_path(policy, jit_frozen(policy, rows[0]))),
+        ORT_ONE: (1, OnnxPolicy(onnx_path, threads=1).select_action),
+        ORT_ALL: (1, OnnxPolicy(onnx_path).select_action),
     }
 
 
@@ -127,20 +127,27 @@ class Timings:
     cpu: list[float]
 
 
-def time_interleaved(paths: dict[str, Act], rows: list, calls: int = CALLS) -> dict[str, Timings]:
-    """Wall and CPU seconds per call of every path; call i of each path runs back to back on row i."""
-    for i in range(WARMUP):
-        for act in paths.values():
-            act(rows[i % len(rows)])
+def time_in_rounds(paths: dict[str, tuple[int, Act]], rows: list, calls: int = CALLS,
+                   block: int = BLOCK) -> dict[str, Timings]:
+    """Wall and CPU seconds per call of every path: ``calls / block`` rounds, each timing every
+    path for ``block`` consecutive calls (after ``WARMUP`` calls per path in the first round)."""
     times = {name: Timings([], []) for name in paths}
     wall, cpu = time.perf_counter, time.thread_time
-    for i in range(calls):
-        row = rows[i % len(rows)]
-        for name, act in paths.items():
-            w, c = wall(), cpu()
-            act(row)
-            times[name].cpu.append(cpu() - c)
-            times[name].wall.append(wall() - w)
+    saved = torch.get_num_threads()
+    try:
+        for r in range(calls // block):
+            for name, (threads, act) in paths.items():
+                torch.set_num_threads(threads)
+                if r == 0:
+                    for i in range(WARMUP):
+                        act(rows[i % len(rows)])
+                for i in range(r * block, (r + 1) * block):
+                    w, c = wall(), cpu()
+                    act(rows[i % len(rows)])
+                    times[name].cpu.append(cpu() - c)
+                    times[name].wall.append(wall() - w)
+    finally:
+        torch.set_num_threads(saved)
     return times
 
 
@@ -155,28 +162,18 @@ def _latency_figures(name: str, t: Timings, target: bool) -> list[Figure]:
 
 
 def measure(run_dir: Path, onnx_path: Path, rows: list) -> list[Figure]:
-    from pih.export import OnnxPolicy
     from pih.policies.policy import Policy
 
     policy = Policy.load(run_dir)
-    threads = torch.get_num_threads()
     load_before = load_average()
-    torch.set_num_threads(1)
-    try:
-        paths = one_thread_paths(policy, onnx_path, rows)
-        compile_seconds = None
-        if os.environ.get("PIH_BENCH_COMPILE") == "1":
-            paths["torch.compile (inductor), channels_last"], compile_seconds = compiled_path(policy, rows)
-        check_same(paths, policy.select_action, rows)
-        times = time_interleaved(paths, rows)
-    finally:
-        torch.set_num_threads(threads)
-    two = {f"eager PyTorch, {threads} torch threads": policy.select_action}
-    two_times = time_interleaved(two, rows, EAGER_TWO_THREAD_CALLS)
-    ort2 = {ORT_TWO: OnnxPolicy(onnx_path, threads=2).select_action}
-    check_same(ort2, policy.select_action, rows)
-    two_times.update(time_interleaved(ort2, rows))
-    return summarise(times, two_times, compile_seconds, (load_before, load_average())) + [flop_bound()]
+    timed = paths(policy, onnx_path, rows)
+    compile_seconds = None
+    if os.environ.get("PIH_BENCH_COMPILE") == "1":
+        act, compile_seconds = compiled_path(policy, rows)
+        timed["torch.compile (inductor), channels_last, 1 thread"] = (1, act)
+    check_same({name: act for name, (_, act) in timed.items()}, policy.select_action, rows)
+    times = time_in_rounds(timed, rows)
+    return summarise(times, compile_seconds, (load_before, load_average())) + [flop_bound()]
 
 
 def flop_bound() -> Figure:
@@ -194,18 +191,17 @@ def flop_bound() -> Figure:
                   note=f"{flops / 1e9:.2f} GFLOP / {gflops:.0f} GFLOP/s (fp32, one core)")
 
 
-def summarise(times: dict[str, Timings], two_times: dict[str, Timings], compile_seconds: float | None,
+def summarise(times: dict[str, Timings], compile_seconds: float | None,
               loads: tuple[float, float]) -> list[Figure]:
-    optimised, eager = ORT_ONE, EAGER
     figures: list[Figure] = []
-    for name, seconds in {**times, **two_times}.items():
-        figures += _latency_figures(name, seconds, target=name in (ORT_ONE, ORT_TWO))
-    p_eager, p_opt = percentiles_ms(times[eager].wall), percentiles_ms(times[optimised].wall)
+    for name, seconds in times.items():
+        figures += _latency_figures(name, seconds, target=name == ORT_ALL)
+    p_eager = percentiles_ms(times[EAGER].wall)
     best = min(times, key=lambda n: percentiles_ms(times[n].wall)[50])
-    cpu_ratio = percentiles_ms(times[eager].cpu)[50] / percentiles_ms(times[optimised].cpu)[50]
-    figures.append(Figure("latency p50 speed-up, ONNX Runtime 1 thread over eager", p_eager[50] / p_opt[50], "x",
-                          note=f"same interleaved run; p99 ratio {p_eager[99] / p_opt[99]:.2f}, CPU-time p50 ratio "
-                               f"{cpu_ratio:.2f}; fastest p50: {best}"))
+    for name in (ORT_ONE, ORT_ALL):
+        p = percentiles_ms(times[name].wall)
+        figures.append(Figure(f"latency p50 speed-up, {name} over eager 1 thread", p_eager[50] / p[50], "x",
+                              note=f"same run; p99 ratio {p_eager[99] / p[99]:.2f}; fastest p50: {best}"))
     if compile_seconds is not None:
         figures.append(Figure("torch.compile first call (compilation)", compile_seconds, "s"))
     figures.append(Figure("load average during the latency runs", max(loads), "processes",

@@ -223,3 +223,19 @@ def test_the_onnx_policy_runs_without_torch(trained: dict) -> None:
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["(3,)", "float32", "False"]
+
+
+def test_a_deployed_policy_uses_every_core_and_rollout_workers_one(trained: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The control loop waits for its action, so ``OnnxPolicy`` takes every core it may run on
+    (the latency target is met on 2 threads, not on 1); parallel rollout workers take one each."""
+    import os
+
+    from pih.export import OnnxSource, deployment_threads, session_options
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert deployment_threads() == 3
+    assert session_options().intra_op_num_threads == 3
+    assert session_options(threads=1).intra_op_num_threads == 1
+    assert OnnxSource(trained["onnx"]["eef"]).threads == 1
+    with pytest.raises(PihError, match="threads must be >= 1"):
+        session_options(threads=0)

@@ -82,3 +82,55 @@ def test_split_features_concatenate_in_mask_order(demos: Path) -> None:
     torch.testing.assert_close(stacked[: split.starts[1]], cached[split.demos[0]])
     with pytest.raises(PihError, match="feature cache has no demo_99"):
         features.split_features(cached, ["demo_99"])
+
+
+def _encoder_with_trained_statistics() -> torch.nn.Module:
+    """A random encoder whose batch norms hold non-trivial statistics, as trained weights do
+    (the fresh init's mean 0 / var 1 would hide a wrong batch-norm folding)."""
+    from pih.policies.encoders import random_encoder
+
+    encoder = random_encoder(0)
+    g = torch.Generator().manual_seed(1)
+    for m in encoder.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.3)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+    return encoder.eval()
+
+
+@pytest.mark.parametrize("batch", [1, 5, 64])
+def test_optimised_inference_path_equals_eager(batch: int) -> None:
+    from pih.policies.encoders import inference_encoder
+
+    encoder = _encoder_with_trained_statistics()
+    fast, name = inference_encoder(encoder)
+    images = torch.randint(0, 256, (batch, 60, 60, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    with torch.inference_mode():
+        want, got = encoder(images), fast(images)
+    assert name == "onednn-frozen"
+    assert got.shape == (batch, 512) and got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_optimised_inference_path_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pih.policies.encoders import inference_encoder
+
+    encoder = _encoder_with_trained_statistics()
+    def broken(module, example):  # a torch without a working torch.jit
+        raise RuntimeError("tracing is gone")
+    monkeypatch.setattr(torch.jit, "trace", broken)
+    with pytest.warns(RuntimeWarning, match="tracing is gone"):
+        fast, name = inference_encoder(encoder)
+    assert name == "eager" and fast is encoder
+
+
+def test_optimised_inference_path_that_disagrees_is_not_used(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pih.policies.encoders import inference_encoder
+
+    encoder = _encoder_with_trained_statistics()
+    monkeypatch.setattr(torch.jit, "optimize_for_inference", lambda m: (lambda x: m(x) * 1.01))
+    with pytest.warns(RuntimeWarning, match="differs from eager"):
+        fast, name = inference_encoder(encoder)
+    assert name == "eager" and fast is encoder

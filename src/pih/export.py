@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 import io
 import json
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -194,10 +195,23 @@ def _image_shape(env_config: Mapping[str, Any]) -> tuple[int, int, int]:
 
 
 # ------------------------------------------------------------------------------------ runtime
-def session_options(threads: int = 1, optimization: str = "all"):
-    """ONNX Runtime options for a control loop: ``threads`` intra-op threads (1 by default: one
-    batch-1 ResNet18 at 60x60 does not split well, and the simulator needs the other core),
-    sequential execution, graph optimisation ``all`` / ``extended`` / ``basic`` / ``none``."""
+def deployment_threads() -> int:
+    """Intra-op threads of a deployed policy: every core this process may run on.
+
+    A control loop waits for its action, so the policy may use the whole machine while it runs:
+    on the 2-core benchmark machine, batch-1 latency is ~1.7 ms on 2 threads against ~3 ms on one
+    (``make bench``, policy). Rollouts in parallel workers pass ``threads=1`` instead.
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def session_options(threads: int | None = None, optimization: str = "all"):
+    """ONNX Runtime options for a control loop: ``threads`` intra-op threads (None: every core,
+    :func:`deployment_threads`), sequential execution, graph optimisation ``all`` / ``extended``
+    / ``basic`` / ``none``."""
     import onnxruntime as ort
 
     levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
@@ -206,6 +220,7 @@ def session_options(threads: int = 1, optimization: str = "all"):
               "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
     if optimization not in levels:
         raise PihError(f"unknown ONNX Runtime optimisation {optimization!r}; choose one of: {', '.join(levels)}")
+    threads = deployment_threads() if threads is None else threads
     if threads < 1:
         raise PihError(f"ONNX Runtime threads must be >= 1, got {threads}")
     options = ort.SessionOptions()
@@ -227,7 +242,7 @@ class OnnxPolicy:
     not ONNX, or an ONNX model that was not written by :func:`export`.
     """
 
-    def __init__(self, path: str | Path, threads: int = 1, optimization: str = "all") -> None:
+    def __init__(self, path: str | Path, threads: int | None = None, optimization: str = "all") -> None:
         self.path = Path(path)
         self._session = _open_session(self.path, session_options(threads, optimization))
         self.metadata = _read_metadata(self._session, self.path)

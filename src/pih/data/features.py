@@ -26,7 +26,7 @@ from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import atomic_path
 from pih.paths import cache_dir
-from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256
+from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256, inference_encoder
 
 
 @dataclass(frozen=True)
@@ -119,16 +119,22 @@ def _image_batches(demos: DemoFile, batch_size: int) -> Iterator[tuple[list[tupl
 
 def compute_image_features(path: Path, encoder: ImageEncoder, progress: bool = True,
                            batch_size: int = 256) -> dict[str, torch.Tensor]:
-    """Run ``encoder`` (eval mode, inference mode, CPU) over every masked demo's images."""
+    """Run ``encoder`` (eval mode, inference mode, CPU) over every masked demo's images.
+
+    Through :func:`~pih.policies.encoders.inference_encoder` (oneDNN's frozen inference path,
+    equal to eager PyTorch to ~1e-6; eager when that path is unavailable).
+    """
     from tqdm import tqdm
 
-    encoder = encoder.eval()
     out: dict[str, torch.Tensor] = {}
     with open_demos(path) as demos, torch.inference_mode():
-        total = sum(demos.num_samples(n) for n in _masked_demos(demos))
+        names = _masked_demos(demos)
+        total = sum(demos.num_samples(n) for n in names)
+        shape = tuple(demos.array(names[0], "image").shape[1:]) if names else (60, 60, 3)
+        encoder_fn, _ = inference_encoder(encoder, shape)
         bar = tqdm(total=total, desc="image features", unit="img", disable=not progress, leave=False)
         for owners, images in _image_batches(demos, batch_size):
-            feats = torch.cat([encoder(torch.from_numpy(chunk)) for chunk in _chunks(images, batch_size)])
+            feats = torch.cat([encoder_fn(torch.from_numpy(chunk)) for chunk in _chunks(images, batch_size)])
             _scatter(out, owners, feats)
             bar.update(len(images))
         bar.close()

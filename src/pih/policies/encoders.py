@@ -27,9 +27,12 @@ Importing :mod:`pih.train` or :mod:`pih.policies.policy` before rendering keeps 
 
 from __future__ import annotations
 
+import copy
 import hashlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 import torchvision  # noqa: F401 - see the note on import order below
@@ -95,6 +98,46 @@ def random_encoder(seed: int) -> ImageEncoder:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return ImageEncoder().eval()
+
+
+InferenceFn = Callable[[torch.Tensor], torch.Tensor]
+"""uint8 image ``(B, H, W, 3)`` -> feature ``(B, 512)`` float32, under ``torch.inference_mode``."""
+
+INFERENCE_TOLERANCE = 1e-4
+"""Largest feature difference (absolute, relative to the features' scale) the optimised path may
+show against eager PyTorch on its probe batch; fp32 reassociation gives about 1e-6 here."""
+
+
+def inference_encoder(encoder: ImageEncoder, image_shape: tuple[int, int, int] = (60, 60, 3)) -> tuple[InferenceFn, str]:
+    """A faster function equal to ``encoder`` for frozen-encoder inference, and its name.
+
+    oneDNN's inference path: the module in ``channels_last``, traced, frozen (batch norm folded
+    into the convolutions, weights as constants) and ``torch.jit.optimize_for_inference`` (which
+    keeps activations in oneDNN's blocked layout between layers instead of reordering around every
+    convolution). On 2 cores it extracts ~1.7x the images/s of eager PyTorch at batch 64-256
+    (``make bench``, encoder). torch marks ``torch.jit`` deprecated; if tracing fails, or the
+    result differs from eager on a probe batch by more than :data:`INFERENCE_TOLERANCE`, the eager
+    module is returned (name ``"eager"``) with a warning, so a future torch is slower, never wrong.
+
+    ``image_shape`` (H, W, 3) is the shape traced; other batch sizes work, other image sizes may not.
+    """
+    encoder = encoder.eval()
+    probe = torch.randint(0, 256, (4, *image_shape), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch.jit's deprecation and tracer warnings
+            module = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
+            fast = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(module, probe[:2])))
+        with torch.inference_mode():
+            want, got = encoder(probe), fast(probe)
+        diff = float((got - want).abs().max()) / max(1.0, float(want.abs().max()))
+        if not diff <= INFERENCE_TOLERANCE:
+            raise RuntimeError(f"differs from eager PyTorch by {diff:.3g}")
+    except Exception as exc:  # noqa: BLE001 - any failure of the optional fast path falls back
+        warnings.warn(f"oneDNN inference path unavailable ({type(exc).__name__}: {exc}); using eager PyTorch",
+                      RuntimeWarning, stacklevel=2)
+        return encoder, "eager"
+    return fast, "onednn-frozen"
 
 
 def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
