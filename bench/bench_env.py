@@ -59,6 +59,20 @@ def _bare(env: gym.Env, episodes: list, camera) -> int:
     return n
 
 
+ROUNDS = 5
+"""Alternating rounds of our step and the bare physics; each figure is its best round, so a
+neighbour's burst of load slows one round of each, not the whole of one side."""
+
+
+def _alternating_best(fns: list) -> list[float]:
+    """Best items/s of each of ``fns`` (called in turn, ``ROUNDS`` times each)."""
+    best = [0.0] * len(fns)
+    for _ in range(ROUNDS):
+        for i, fn in enumerate(fns):
+            best[i] = max(best[i], best_rate(fn, repeats=1))
+    return best
+
+
 def run() -> list[Figure]:
     from pih.sim.render import wrist_camera
 
@@ -66,10 +80,9 @@ def run() -> list[Figure]:
     for image, label in ((True, "with image"), (False, "without image")):
         env = gym.make("pih/PegInHole-v0", observe_image=image).unwrapped
         episodes = _expert_episodes(env)
-        ours = best_rate(lambda: _ours(env, episodes))
         bare_env = gym.make("pih/PegInHole-v0", observe_image=False).unwrapped
         camera = wrist_camera(bare_env.model, 60) if image else None
-        bare = best_rate(lambda: _bare(bare_env, episodes, camera))
+        ours, bare = _alternating_best([lambda: _ours(env, episodes), lambda: _bare(bare_env, episodes, camera)])
         if camera is not None:
             camera.close()
         env.close()
@@ -77,7 +90,8 @@ def run() -> list[Figure]:
         ratio = bare / ours
         figs.append(Figure(f"env control steps/s, one core, {label}", ours, "steps/s"))
         figs.append(Figure(f"env overhead, {label} (our step time / bare)", ratio, "x", "<= 1.3", ratio <= 1.3,
-                           f"bare mj_step(nstep=50){' + render' if image else ''}: {bare:.0f} steps/s"))
+                           f"bare mj_step(nstep=50){' + render' if image else ''}: {bare:.0f} steps/s; "
+                           f"best of {ROUNDS} alternating rounds"))
     figs.append(_render_ms())
     return figs
 
