@@ -4,7 +4,9 @@ Not in the default set; run it by name: ``python bench/run.py reproduce``. The s
 subprocess (``python -m pih.cli reproduce --preset PRESET --out TMP --no-progress``) into a fresh
 temporary folder. By default the cache is fresh too (cold: the ``sim`` encoder is pre-trained, the
 features computed), as on a new machine; ``PIH_BENCH_WARM=1`` keeps the user's cache.
-``PIH_BENCH_PRESET`` picks another preset (``smoke`` checks this script in a minute).
+``PIH_BENCH_PRESET`` picks another preset (``smoke`` checks this script in a minute);
+``PIH_BENCH_OUT=DIR`` keeps the study's output folder there (for the README's table) instead of
+a temporary one.
 
 Peak memory, two figures: the largest single process (``ru_maxrss`` of the waited-for children,
 which covers grandchildren such as pool workers once they are reaped), and the largest sum of
@@ -26,6 +28,7 @@ from common import Figure
 
 PRESET = os.environ.get("PIH_BENCH_PRESET", "paper")
 WARM = os.environ.get("PIH_BENCH_WARM") == "1"
+OUT = os.environ.get("PIH_BENCH_OUT")
 TARGET_MINUTES = 30.0
 SAMPLE_S = 0.5
 
@@ -92,7 +95,7 @@ def run() -> list[Figure]:
     with tempfile.TemporaryDirectory(prefix="pih-bench-reproduce-") as tmp:
         if not WARM:
             env["PIH_CACHE_DIR"] = str(Path(tmp) / "cache")
-        code, seconds, largest, tree = reproduce(Path(tmp) / "results", env)
+        code, seconds, largest, tree = reproduce(Path(OUT) if OUT else Path(tmp) / "results", env)
     if code != 0:
         raise RuntimeError(f"pih reproduce --preset {PRESET} exited with status {code}")
     minutes = seconds / 60
