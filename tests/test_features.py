@@ -134,3 +134,31 @@ def test_optimised_inference_path_that_disagrees_is_not_used(monkeypatch: pytest
     with pytest.warns(RuntimeWarning, match="differs from eager"):
         fast, name = inference_encoder(encoder)
     assert name == "eager" and fast is encoder
+
+
+def test_two_processes_needing_the_same_features_compute_them_once(demos: Path, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """The cache entry's lock (an flock, per open file: threads stand in for processes here)."""
+    import threading
+    import time
+
+    monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path / "cache"))
+    weights = resolve_encoder_weights("random")
+    calls = []
+    compute = features.compute_image_features
+
+    def slow(*args, **kwargs):
+        calls.append(1)
+        time.sleep(0.3)  # the other caller arrives while this one computes
+        return compute(*args, **kwargs)
+
+    monkeypatch.setattr(features, "compute_image_features", slow)
+    results: list[dict] = []
+    threads = [threading.Thread(target=lambda: results.append(features.image_features(demos, weights, progress=False)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(results) == 2
+    assert all(torch.equal(results[0][k], results[1][k]) for k in results[0])

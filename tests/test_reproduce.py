@@ -1,5 +1,6 @@
-"""``pih reproduce --preset smoke`` end to end: the complete table, the cache, SIGKILL and resume,
-identical results from a second run and from Ray, and one-line errors.
+"""``pih reproduce --preset smoke`` end to end: the complete table, the cache, identical results from
+a second run from scratch (fresh folder and cache), provenance, SIGKILL and resume, Ray, and
+one-line errors.
 
 The tests share one uninterrupted run (``study``) and run in file order.
 """
@@ -24,9 +25,11 @@ from pih.study.paper_table import TABLE2
 PIH = [sys.executable, "-m", "pih.cli"]
 
 
-def _reproduce(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
+def _reproduce(out: Path, *extra: str, check: bool = True, cache: Path | None = None) -> subprocess.CompletedProcess:
+    """``pih reproduce --preset smoke`` into ``out``; with ``cache``, a cache folder of its own."""
+    env = None if cache is None else {**os.environ, "PIH_CACHE_DIR": str(cache)}
     proc = subprocess.run([*PIH, "reproduce", "--preset", "smoke", "--out", str(out), "--workers", "2",
-                           "--no-progress", *extra], capture_output=True, text=True, timeout=900)
+                           "--no-progress", *extra], capture_output=True, text=True, timeout=900, env=env)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
@@ -47,8 +50,9 @@ def _events(root: Path, event: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, dict]]:
+    """The uninterrupted run, from scratch: a fresh folder and a fresh cache (``root.parent / "cache"``)."""
     root = tmp_path_factory.mktemp("study") / "results"
-    proc = _reproduce(root)
+    proc = _reproduce(root, cache=root.parent / "cache")
     assert "reproduce (smoke): 23 table rows" in proc.stdout
     yield root, _results(root)
     shutil.rmtree(root / "runs", ignore_errors=True)  # 22 checkpoints of ~45 MB each
@@ -137,7 +141,58 @@ def test_a_changed_setting_reruns_only_what_depends_on_it(study, tmp_path: Path)
     _drop_runs(copy)
 
 
-# ------------------------------------------------------------------ crash safety and determinism
+# ------------------------------------------------------------------ determinism and provenance
+def _tensors_equal(a: Path, b: Path) -> bool:
+    from safetensors.torch import load_file
+
+    x, y = load_file(str(a)), load_file(str(b))
+    return x.keys() == y.keys() and all(bool((x[k] == y[k]).all()) for k in x)
+
+
+def test_a_second_run_from_scratch_gives_identical_results(study, tmp_path: Path) -> None:
+    """Another fresh folder and another fresh cache: the same results.json once timing is dropped,
+    the same demonstrations, image features and weights."""
+    from pih.data.demos import content_hash
+
+    root, results = study
+    again = tmp_path / "results"
+    proc = _reproduce(again, cache=tmp_path / "cache")
+    assert "ran 62 task(s), reused 0 from the cache" in proc.stdout, "nothing came from the first run"
+    assert _results(again) == results
+    assert content_hash(again / "data/demos.hdf5") == content_hash(root / "data/demos.hdf5")
+    first, second = (sorted((c / "features").glob("*.safetensors")) for c in (root.parent / "cache", tmp_path / "cache"))
+    assert [p.name for p in first] == [p.name for p in second] and len(first) == 1
+    assert _tensors_equal(first[0], second[0]), "image features computed twice from scratch agree"
+    runs = sorted(p.name for p in (root / "runs").iterdir())
+    assert runs == sorted(p.name for p in (again / "runs").iterdir()) and len(runs) == 22
+    for name in runs:
+        assert _tensors_equal(root / "runs" / name / "model.safetensors", again / "runs" / name / "model.safetensors"), name
+    _drop_runs(again)
+
+
+def test_results_and_evaluations_record_settings_seeds_versions_and_commit(study) -> None:
+    import mujoco
+    import torch
+
+    import pih
+    from pih.provenance import git_commit
+
+    root, results = study
+    want = {"pih_version": pih.__version__, "mujoco_version": mujoco.__version__,
+            "torch_version": torch.__version__, "git_commit": git_commit()}
+    settings = results["settings"]
+    assert settings["preset"] == "smoke" and settings["collect_seed"] == 0 and settings["eval_seed"] == 1
+    assert {k: results["provenance"].get(k) for k in want} == want
+    for path in sorted((root / "evals").glob("*.json")):
+        record = json.loads(path.read_text())
+        assert record["settings"]["seed"] == settings["eval_seed"] and record["env_config"], path.name
+        assert {k: record["provenance"].get(k) for k in want} == want, path.name
+    for run in sorted((root / "runs").iterdir()):
+        config = json.loads((run / "config.json").read_text())
+        assert "seed" in config["train_config"] and {k: config["provenance"].get(k) for k in want} == want, run.name
+
+
+# ------------------------------------------------------------------ crash safety
 def _kill_after(root: Path, done_events: int) -> None:
     """Start reproduce, SIGKILL it once the log holds ``done_events`` finished tasks."""
     proc = subprocess.Popen([*PIH, "reproduce", "--preset", "smoke", "--out", str(root), "--workers", "2",

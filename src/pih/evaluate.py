@@ -407,10 +407,25 @@ def _stack(slots: Sequence[_Slot], keys: Sequence[str]) -> dict[str, np.ndarray]
     return {k: np.stack([s.obs[k] for s in slots]) for k in keys}
 
 
-def _check_actions(actions: np.ndarray, n: int) -> np.ndarray:
+class PolicyOutputError(PihError, ValueError):
+    """The policy returned actions the environment cannot take (wrong shape, NaN or infinite):
+    a checkpoint or exported file whose weights are not finite, or one made for another task.
+    A :class:`PihError` (one line from the CLI) and a ``ValueError`` (what the env would raise)."""
+
+
+def _check_actions(actions: np.ndarray, running: Sequence[_Slot]) -> np.ndarray:
+    """``actions`` as a (B, 3) float32 array once it has that shape and finite values, else
+    :class:`PolicyOutputError` naming the first bad episode (nothing is integrated)."""
+    n = len(running)
     actions = np.asarray(actions, dtype=np.float32)
     if actions.shape != (n, 3):
-        raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({n}, 3)")
+        raise PolicyOutputError(f"policy returned actions of shape {actions.shape}, expected ({n}, 3)")
+    finite = np.isfinite(actions).all(axis=1)
+    if not finite.all():
+        slot = running[int(np.flatnonzero(~finite)[0])]
+        raise PolicyOutputError(
+            f"policy returned the non-finite action {actions[~finite][0].tolist()} in episode {slot.episode} "
+            f"at step {slot.steps + 1}; its weights are probably not finite (diverged): retrain or re-export it")
     return actions
 
 
@@ -438,7 +453,7 @@ def run_chunk(
     try:
         slots = [_start(env, ep, settings, policy, video) for env, ep in zip(envs, episodes)]
         while running := [s for s in slots if not s.done]:
-            actions = _check_actions(policy.act(_stack(running, policy.keys), [s.episode for s in running]), len(running))
+            actions = _check_actions(policy.act(_stack(running, policy.keys), [s.episode for s in running]), running)
             for slot, action in zip(running, actions):
                 _advance(slot, action, settings.max_steps, video)
                 if slot.done:
@@ -589,10 +604,13 @@ def evaluate(
         check_compatible(trained, target, keys, f"checkpoint {source.describe()}")
     started, t0 = datetime.now(timezone.utc), time.perf_counter()
     with _ProgressBar(settings.episodes, progress, source.name()) as tick:
-        if workers <= 1 or len(chunks(settings.episodes, settings.batch)) == 1:
-            records = _run_in_process(source, target, settings, video_dir, tick)
-        else:
-            records = _run_in_pool(source, target, settings, workers, video_dir, tick)
+        try:
+            if workers <= 1 or len(chunks(settings.episodes, settings.batch)) == 1:
+                records = _run_in_process(source, target, settings, video_dir, tick)
+            else:
+                records = _run_in_pool(source, target, settings, workers, video_dir, tick)
+        except PolicyOutputError as exc:
+            raise PolicyOutputError(f"{source.describe()}: {exc}") from exc
     return _record(source, settings, target, records, {
         "started_at": started.isoformat(timespec="seconds"), "wall_s": round(time.perf_counter() - t0, 3),
         "workers": max(1, workers),
@@ -616,7 +634,7 @@ def _record(source: PolicySource, settings: EvalSettings, env_config: EnvConfig,
         "settings": settings.to_dict(), "env_config": env_config.to_dict(),
         "episodes": [r.to_dict() for r in records],
         "summary": summarize([r.outcome for r in records]),
-        "provenance": provenance(include_torch="torch" in sys.modules),
+        "provenance": provenance(),  # torch's version even where only the workers import it
         "timing": timing,
     }
 
@@ -652,7 +670,7 @@ def strip_timing(record: Mapping[str, Any]) -> dict:
 
 
 __all__ = [
-    "BatchPolicy", "CheckpointSource", "EpisodeRecord", "EvalSettings", "ExpertSource", "PolicySource",
-    "StatelessPolicy", "check_compatible", "chunks", "episode_seed", "evaluate", "make_env", "run_chunk",
-    "summarize", "summary_line", "strip_timing", "write_video",
+    "BatchPolicy", "CheckpointSource", "EpisodeRecord", "EvalSettings", "ExpertSource", "PolicyOutputError",
+    "PolicySource", "StatelessPolicy", "check_compatible", "chunks", "episode_seed", "evaluate", "make_env",
+    "run_chunk", "summarize", "summary_line", "strip_timing", "write_video",
 ]

@@ -5,7 +5,8 @@
 - ``config.json``: the resolved config, the controller spec, the architecture, the encoder
   weights, the dataset's env config and fingerprint, the EEf used (K > 1), provenance.
 - ``model.safetensors``: the best-on-validation :class:`~pih.policies.controllers.PolicyModule`
-  (encoder, feature MLP, head, normalisation buffers), enough to act.
+  (encoder, feature MLP, head, normalisation buffers), enough to act; its metadata repeats the
+  train config, dataset fingerprint and provenance (:func:`model_metadata`).
 - ``metrics.csv`` (per-epoch train/valid loss, mm^2), ``loss_curve.png``, ``summary.json`` (best
   epoch, valid and test loss; written last, it marks the run as finished).
 - ``state.safetensors`` while running: model, best model, optimizer and shuffling RNG state after
@@ -251,6 +252,9 @@ def _load_eef(cfg: TrainConfig, env_config: dict) -> tuple[ControllerNet | None,
     if cfg.eef is None:
         raise PihError(f"--horizon {cfg.horizon} needs the EEf model: train `--controller eef --horizon 1` "
                        "first, then pass --eef RUN_DIR")
+    if not cfg.eef.is_dir():
+        raise PihError(f"--eef {cfg.eef} does not exist; train the rollout model first (`pih train --controller eef "
+                       "--horizon 1 --out DIR`) and pass that DIR")
     policy = Policy.load(cfg.eef)
     if policy.spec.keys != ("ee",):
         raise PihError(f"--eef {cfg.eef} is a {policy.spec.name} controller; the rollout model must read ee only "
@@ -503,7 +507,21 @@ def _test_losses(run: _Run, module: PolicyModule) -> dict[str, float]:
             "test_loss_1step": evaluate(model, split, 1, None)}
 
 
-def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None) -> dict:
+def model_metadata(spec: ControllerSpec, cfg: TrainConfig, fingerprint: str) -> dict[str, str]:
+    """The metadata of ``model.safetensors``: one key, ``pih``, holding sorted JSON of the format,
+    the controller, the settings that decide the weights (the resolved train config, seed
+    included, without paths and resume/force), the dataset fingerprint and the provenance of the
+    process that wrote them, so a weights file copied out of its run folder still says what
+    produced it. One key because safetensors writes a metadata map in hash order; so two
+    identical runs write identical bytes, wherever their folders are."""
+    settings = {k: v for k, v in _resolved_config(cfg, spec).items() if k not in _NOT_COMPARED_ON_RESUME}
+    info = {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION, "controller": spec.name,
+            "train_config": settings, "dataset_fingerprint": fingerprint, "provenance": provenance()}
+    return {"pih": json.dumps(info, sort_keys=True)}
+
+
+def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None,
+            fingerprint: str) -> dict:
     """Write model.safetensors, the plot and summary.json (last); returns the summary."""
     from safetensors.torch import save_file
 
@@ -511,7 +529,7 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
     module = _final_module(run, best, encoder)
     with atomic_path(out / MODEL_FILE) as tmp:
         save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp),
-                  metadata={"format": RUN_FORMAT, "controller": run.spec.name})
+                  metadata=model_metadata(run.spec, cfg, fingerprint))
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
         "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped_early": loop.epoch < cfg.epochs,
@@ -543,7 +561,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     resuming = cfg.resume and (cfg.out / CONFIG_FILE).is_file()
     if resuming:
         _check_resumable(cfg.out, header)
-        if (cfg.out / SUMMARY_FILE).is_file():
+        if (cfg.out / SUMMARY_FILE).is_file():  # finished; a kill after summary.json can leave the state
+            (cfg.out / STATE_FILE).unlink(missing_ok=True)
             return cfg.out
     else:
         write_json(cfg.out / CONFIG_FILE, header)
@@ -553,5 +572,5 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     if resuming and (cfg.out / STATE_FILE).is_file():
         loop, best = _load_state(cfg.out, run.model, run.optimizer, run.generator)
     best = _run_epochs(run, loop, best, progress)
-    _finish(run, loop, best, encoder)
+    _finish(run, loop, best, encoder, fingerprint)
     return cfg.out

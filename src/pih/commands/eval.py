@@ -45,8 +45,12 @@ def _env_config(path: Path | None):
     from pih.io import read_json
 
     d = read_json(path, "env config")
+    if not isinstance(d, dict):
+        raise PihError(f"--env-config {path} is not an EnvConfig JSON object; write one with EnvConfig.to_dict()")
     try:
         return EnvConfig.from_dict(d)
+    except PihError as exc:  # an invalid setting: say which file holds it
+        raise PihError(f"--env-config {path}: {exc}") from exc
     except (TypeError, AttributeError) as exc:
         raise PihError(f"{path} is not an EnvConfig JSON ({exc})") from exc
 

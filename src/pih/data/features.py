@@ -24,7 +24,7 @@ import torch
 from pih.data.demos import DemoFile, SplitArrays, open_demos
 from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
-from pih.io import atomic_path
+from pih.io import atomic_path, locked, remove_stale
 from pih.paths import cache_dir
 from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256, inference_encoder
 
@@ -74,25 +74,40 @@ def image_features(path: Path, weights: EncoderWeights, encoder: ImageEncoder | 
     """Features f^I (T, 512) float32 of every demo in the file's masks, keyed by demo name.
 
     Read from the cache when present; otherwise computed with ``encoder`` (built from
-    ``weights`` when None) in eval mode and written to the cache atomically.
+    ``weights`` when None) in eval mode and written to the cache atomically. Computing holds a
+    lock on the cache entry, so two processes that need the same features compute them once, and
+    the holder removes what a killed earlier write left behind.
     """
     path = Path(path)
-    target = feature_cache_path(fingerprint or dataset_fingerprint(path), weights)
-    if target.is_file():
-        from safetensors.torch import load_file
+    fingerprint = fingerprint or dataset_fingerprint(path)
+    target = feature_cache_path(fingerprint, weights)
+    if not target.is_file():
+        with locked(target.with_name(target.name + ".lock")):
+            if not target.is_file():
+                remove_stale(target)
+                features = compute_image_features(path, encoder or weights.build(), progress, batch_size)
+                _save_features(target, features, path, fingerprint, weights)
+                return features
+    from safetensors.torch import load_file
 
-        return load_file(str(target))
-    features = compute_image_features(path, encoder or weights.build(), progress, batch_size)
-    _save_features(target, features, path, weights)
-    return features
+    return load_file(str(target))
 
 
-def _save_features(target: Path, features: dict[str, torch.Tensor], source: Path, weights: EncoderWeights) -> None:
+def _save_features(target: Path, features: dict[str, torch.Tensor], source: Path, fingerprint: str,
+                   weights: EncoderWeights) -> None:
+    """Write the cache entry; its metadata (one ``pih`` key of sorted JSON, so the bytes do not
+    depend on safetensors' map order) names the dataset, the weights and what computed them."""
+    import json
+
     from safetensors.torch import save_file
 
-    meta = {"dataset": str(source), "weights": weights.spec, "weights_id": weights.weights_id, "arch": ENCODER_ARCH}
+    from pih.provenance import provenance
+
+    info = {"dataset": str(source), "dataset_fingerprint": fingerprint, "weights": weights.spec,
+            "weights_id": weights.weights_id, "arch": ENCODER_ARCH, "provenance": provenance()}
     with atomic_path(target) as tmp:
-        save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=meta)
+        save_file({k: v.contiguous() for k, v in features.items()}, str(tmp),
+                  metadata={"pih": json.dumps(info, sort_keys=True)})
 
 
 def _masked_demos(demos: DemoFile) -> list[str]:

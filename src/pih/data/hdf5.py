@@ -44,17 +44,18 @@ _DEMO_RE = re.compile(r"^demo_\d+$")
 
 # ---------------------------------------------------------------------- writer
 def root_attrs(seed: int, episodes: int, hole: str, env_config: EnvConfig, expert_config: dict) -> dict[str, Any]:
-    """The root attributes of a file collected with these settings (plus ``git_commit`` where known)."""
+    """The root attributes of a file collected with these settings (plus ``git_commit`` and
+    ``torch_version`` where known: collection runs no torch, but every artefact names it)."""
     import pih
-    from pih.provenance import git_commit
+    from pih.provenance import git_commit, torch_version
 
     attrs = {
         "pih_format": FORMAT, "format_version": FORMAT_VERSION, "seed": int(seed), "episodes": int(episodes),
         "hole": hole, "env_config": json.dumps(env_config.to_dict()), "expert_config": json.dumps(expert_config),
         "mujoco_version": mujoco.__version__, "pih_version": pih.__version__, "phase_names": json.dumps(list(PHASES)),
     }
-    commit = git_commit()
-    return attrs | ({"git_commit": commit} if commit else {})
+    optional = {"git_commit": git_commit(), "torch_version": torch_version()}
+    return attrs | {k: v for k, v in optional.items() if v}
 
 
 def env_args(env_config: EnvConfig) -> dict[str, Any]:

@@ -53,7 +53,8 @@ class Policy:
         """Load a finished run folder; :class:`PihError` if it is missing, incomplete or malformed."""
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
-            raise PihError(f"checkpoint folder {run_dir} does not exist")
+            raise PihError(f"checkpoint folder {run_dir} does not exist; pass a run folder written by "
+                           "`pih train --out DIR` (or `pih reproduce`, under OUT/runs/)")
         config = read_json(run_dir / CONFIG_FILE, what="checkpoint config")
         spec, hidden = _parse_config(config, run_dir)
         module = build_module(spec, hidden)

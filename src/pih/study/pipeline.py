@@ -207,17 +207,10 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
 
 
 def _provenance() -> dict:
-    """Versions and commit; torch's version from its metadata (this process need not import it)."""
-    from importlib import metadata
-
+    """Versions and commit (torch's version found without importing it: this process need not)."""
     from pih.provenance import provenance
 
-    info = provenance(include_torch=False)
-    try:
-        info["torch_version"] = metadata.version("torch")
-    except metadata.PackageNotFoundError:
-        info["torch_version"] = None
-    return info
+    return provenance()
 
 
 def _networks(root: Path, graph: Graph, markers: Mapping[str, dict], by_task: Mapping[str, dict]) -> list[dict]:

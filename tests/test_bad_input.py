@@ -1,0 +1,221 @@
+"""Issue 6, section 3, walked as one table: every kind of bad input through the CLI gets one line
+on stderr naming the problem, exit status 2, no traceback, and nothing written or changed.
+
+Each case builds its input in a fresh folder (which also holds this test's cache, via
+``PIH_CACHE_DIR``), snapshots every path and file hash under it and under the shared inputs (the
+dataset and the trained checkpoint), runs the command, and compares. Cases that need a process of
+their own (no OpenGL backend: the backend is chosen at import) run ``python -m pih.cli``; the rest
+call :func:`pih.cli.main` in this process. Bad actions are not CLI input: the environment itself
+must refuse them without integrating anything, and ``pih eval`` must turn a policy's NaN output
+into the same kind of one-line error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from pih.cli import main
+from test_demos import make_bad
+from test_train_data import write_demos
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_demos(tmp_path_factory.mktemp("bad-input-data") / "demos.hdf5", episodes=10)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ``resnet+ft`` run (image and F/T, goal independent) trained at 60x60."""
+    from pih.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("bad-input-run") / "run"
+    return train(TrainConfig(data=demos, controller="resnet+ft", out=out, encoder_weights="random", epochs=1,
+                             batch_size=64), progress=False)
+
+
+@dataclass(frozen=True)
+class Inputs:
+    tmp: Path
+    demos: Path
+    checkpoint: Path
+
+
+def _env_config(inputs: Inputs, name: str, scene: dict | None = None, **env: object) -> str:
+    """An env-config JSON file: the checkpoint's with ``scene`` and top-level ``env`` changes."""
+    config = json.loads((inputs.checkpoint / "config.json").read_text())["env_config"]
+    config["scene"].update(scene or {})
+    config.update(env)
+    path = inputs.tmp / name
+    path.write_text(json.dumps(config))
+    return str(path)
+
+
+def _nan_checkpoint(inputs: Inputs) -> str:
+    """A copy of the checkpoint whose head bias is NaN (what a diverged training leaves)."""
+    run = inputs.tmp / "nan-run"
+    shutil.copytree(inputs.checkpoint, run)
+    weights = load_file(str(run / "model.safetensors"))
+    bias = next(k for k in weights if k.startswith("net.head") and k.endswith("bias"))
+    weights[bias] = torch.full_like(weights[bias], float("nan"))
+    save_file(weights, str(run / "model.safetensors"))
+    return str(run)
+
+
+def _train(data: str, *extra: str, controller: str = "resnet+ft") -> Callable[[Inputs], list[str]]:
+    return lambda i: ["train", "--data", data.format(i=i), "--controller", controller, "--out", str(i.tmp / "run"),
+                      "--encoder-weights", "random", "--epochs", "1", "--quiet", *extra]
+
+
+def _bad_data(kind: str) -> Callable[[Inputs], list[str]]:
+    return lambda i: _train(str(make_bad(kind, i.demos, i.tmp)))(i)
+
+
+def _eval(*extra: str, run: Callable[[Inputs], str] = lambda i: str(i.checkpoint),
+          workers: int = 1) -> Callable[[Inputs], list[str]]:
+    return lambda i: ["eval", "--checkpoint", run(i), "--episodes", "2", "--batch", "1", "--max-steps", "3",
+                      "--workers", str(workers), "--json", str(i.tmp / "eval.json"), "--no-progress", *extra]
+
+
+def _eval_in(name: str, scene: dict | None = None, **env: object) -> Callable[[Inputs], list[str]]:
+    return lambda i: _eval("--env-config", _env_config(i, name, scene, **env))(i)
+
+
+NO_GL = {"MUJOCO_GL": "no-such-backend"}
+
+# id: (argv builder, text the one line must contain, environment of a subprocess or None: in process)
+CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
+    # datasets
+    "dataset-missing": (_train("{i.tmp}/nowhere.hdf5"), "does not exist", None),
+    "dataset-not-hdf5": (_bad_data("not_hdf5"), "not an HDF5 file", None),
+    "dataset-truncated": (_bad_data("truncated"), "truncated", None),
+    "dataset-other-format-version": (_bad_data("wrong_version"), "format_version 2", None),
+    "dataset-missing-key": (_bad_data("missing_key"), "misses key data/demo_1/obs/ft", None),
+    "dataset-not-pih": (_bad_data("non_pih"), "not a pih demonstration file", None),
+    # checkpoints
+    "checkpoint-missing-eval": (lambda i: ["eval", "--checkpoint", str(i.tmp / "nope"), "--no-progress"],
+                                "does not exist", None),
+    "checkpoint-missing-export": (lambda i: ["export", "--checkpoint", str(i.tmp / "nope"), "--out",
+                                             str(i.tmp / "policy.onnx")], "does not exist", None),
+    "checkpoint-missing-eef": (_train("{i.demos}", "--horizon", "2", "--eef", "{nope}"),
+                               "--eef {nope} does not exist; train the rollout model first", None),
+    "checkpoint-obs-space-differs": (_eval_in("blind.json", observe_image=False),
+                                     "does not match the environment: observation 'image'", None),
+    "checkpoint-60x60-in-64x64-env": (_eval_in("env64.json", {"image_size": 64, "render_buffer": 64}),
+                                      "is (60, 60, 3) for the checkpoint but (64, 64, 3) in the env", None),
+    "checkpoint-gives-nan-actions": (_eval(run=_nan_checkpoint), "non-finite action [nan, nan, nan] in episode 0",
+                                     None),
+    "checkpoint-gives-nan-actions-in-workers": (_eval(run=_nan_checkpoint, workers=2), "non-finite action", None),
+    # names
+    "unknown-controller": (_train("{i.demos}", controller="resnet+foo"), "unknown controller 'resnet+foo'", None),
+    "unknown-preset": (lambda i: ["reproduce", "--preset", "huge", "--out", str(i.tmp / "study"), "--no-progress"],
+                       "unknown preset 'huge'", None),
+    # settings
+    "negative-clearance": (_eval_in("negative.json", {"clearance": -0.0007}),
+                           "negative.json: invalid scene setting: clearance must be positive", None),
+    "zero-episodes-collect": (lambda i: ["collect", "--episodes", "0", "--out", str(i.tmp / "d.hdf5"), "--workers",
+                                         "1", "--no-progress"], "episodes must be a positive integer", None),
+    "zero-episodes-eval": (lambda i: ["eval", "--expert", "--episodes", "0", "--json", str(i.tmp / "e.json"),
+                                      "--no-progress"], "episodes must be >= 1", None),
+    "zero-episodes-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--episodes", "0", "--out",
+                                           str(i.tmp / "study"), "--no-progress"], "episodes must be >= 1", None),
+    "horizon-0": (_train("{i.demos}", "--horizon", "0"), "horizon must be >= 1", None),
+    # no working OpenGL backend (a process of its own: the backend is chosen when pih is imported)
+    "no-opengl-collect": (lambda i: ["collect", "--episodes", "2", "--workers", "1", "--out", str(i.tmp / "d.hdf5"),
+                                     "--no-progress"], "no working OpenGL backend", NO_GL),
+    "no-opengl-eval": (_eval(), "no working OpenGL backend", NO_GL),
+}
+
+
+def snapshot(*roots: Path) -> dict[str, str]:
+    """Every path under ``roots`` -> the SHA-256 of its bytes (``dir`` for folders)."""
+    out = {}
+    for root in roots:
+        for path in sorted(root.rglob("*")):
+            out[str(path)] = "dir" if path.is_dir() else hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def _run(argv: list[str], env: dict | None, capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
+    if env is None:
+        capsys.readouterr()
+        status = main(argv)
+        captured = capsys.readouterr()
+        return status, captured.out, captured.err
+    environ = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")} | env
+    proc = subprocess.run([sys.executable, "-m", "pih.cli", *argv], env=environ, capture_output=True, text=True,
+                          timeout=300)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_one_line_exit_2_and_changes_nothing(case: str, demos: Path, checkpoint: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    build, message, env = CASES[case]
+    monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path / "cache"))
+    inputs = Inputs(tmp_path, demos, checkpoint)
+    argv = [a.replace("{nope}", str(tmp_path / "nope")) for a in build(inputs)]
+    message = message.replace("{nope}", str(tmp_path / "nope"))
+    before = snapshot(tmp_path, demos.parent, checkpoint)
+    status, out, err = _run(argv, env, capsys)
+    assert status == 2, (out, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), f"not exactly one line on stderr: {err!r}"
+    assert err.startswith(f"pih {argv[0]}: error: ") and message in err, err
+    assert "Traceback" not in out + err
+    assert snapshot(tmp_path, demos.parent, checkpoint) == before, "something was written or changed"
+
+
+def test_debug_shows_the_traceback(demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    inputs = Inputs(tmp_path, demos, Path("unused"))
+    argv = CASES["dataset-not-hdf5"][0](inputs)
+    assert main(["--debug", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and "PihError" in err
+    assert err.splitlines()[-1].startswith("pih train: error: ") and "not an HDF5 file" in err.splitlines()[-1]
+
+
+# ------------------------------------------------------------------ actions given to the environment
+def _full_state(env) -> tuple:
+    """Everything a step could change: MuJoCo's integration state (time, qpos, qvel, act, ctrl,
+    applied forces, mocap, warm start), the filtered wrench, the episode progress, the RNG."""
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(env.model, spec))
+    mujoco.mj_getState(env.model, env.data, state, spec)
+    return state, env._wrench.copy(), env.progress, json.dumps(env.np_random.bit_generator.state, default=str)
+
+
+@pytest.mark.parametrize("action", [
+    [float("nan"), 0.0, 0.0], [0.0, float("inf"), 0.0], [0.0, 0.0, -float("inf")],
+    np.full(3, np.nan, np.float32), [0.001, 0.0], [0.0] * 4, [[0.0, 0.0, 0.0]], 0.001, None, "down",
+], ids=["nan", "inf", "-inf", "nan-float32", "short", "long", "2d", "scalar", "none", "string"])
+def test_bad_actions_raise_and_integrate_nothing(action: object) -> None:
+    from pih.envs.peg_in_hole import EnvConfig, PegInHoleEnv
+
+    env = PegInHoleEnv(EnvConfig(observe_image=False))
+    env.reset(seed=0)
+    env.step(np.array([0.0, 0.0, -0.002], np.float32))
+    before = _full_state(env)
+    with pytest.raises(ValueError, match="action"):
+        env.step(action)
+    after = _full_state(env)
+    np.testing.assert_array_equal(before[0], after[0])
+    np.testing.assert_array_equal(before[1], after[1])
+    assert before[2:] == after[2:]
+    env.close()
