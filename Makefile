@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test reproduce bench clean
+.PHONY: venv test reproduce bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	@bash scripts/ensure-gl.sh
@@ -24,6 +24,9 @@ reproduce: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/run.py
+
+bench-quick: $(STAMP)
+	$(BIN)/python bench/run.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -1,6 +1,8 @@
 """``make bench``: run the benchmarks, print each figure, append them to bench/results.json.
 
-Usage: python bench/run.py [NAME ...]   (names: env, encoder, collect, policy, train, reproduce)
+Usage: python bench/run.py [--quick | NAME ...]   (names: env, encoder, collect, policy, train, reproduce)
+No names: all of them (``make bench``, about 30 minutes, most of it the paper study);
+``make bench-quick`` (``--quick``) leaves out ``reproduce`` (about 4 minutes).
 Benchmarks never run inside ``make test``; their targets are checked here, not by timed tests.
 """
 
@@ -16,12 +18,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import append_results  # noqa: E402
 
 BENCHMARKS = ("env", "encoder", "collect", "policy", "train", "reproduce")
-DEFAULT = ("env", "encoder", "collect", "policy", "train")
-"""``reproduce`` takes about half an hour; run it by name."""
+QUICK = ("env", "encoder", "collect", "policy", "train")
+"""Everything but ``reproduce`` (the whole paper study, about half an hour)."""
 
 
 def main(argv: list[str]) -> int:
-    names = argv or list(DEFAULT)
+    names = list(QUICK) if argv == ["--quick"] else argv or list(BENCHMARKS)
     unknown = sorted(set(names) - set(BENCHMARKS))
     if unknown:
         print(f"bench: unknown benchmark(s) {unknown}; choose from {list(BENCHMARKS)}", file=sys.stderr)
