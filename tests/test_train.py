@@ -230,3 +230,37 @@ def test_a_folder_left_with_only_temporary_files_trains_afresh(demos: Path, tmp_
     run = train(TrainConfig(data=demos, controller="eef", out=out, epochs=1), progress=False)
     assert (run / "config.json").is_file()
     assert not list(run.glob(".tmp-*"))
+
+
+@pytest.mark.parametrize("threads_flag, feature_threads", [([], 3), (["--threads", "1"], 1)])
+def test_cli_computes_features_on_every_core_and_trains_on_one(demos: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch,
+                                                              threads_flag: list[str], feature_threads: int) -> None:
+    """The feature pass (large convolutions) takes every core; the small MLPs train on one thread
+    (unless --threads says otherwise for both); torch's setting is restored after the pass."""
+    import pih.threads
+    from pih.data import features
+
+    monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(pih.threads, "available_cores", lambda: 3)
+    seen = {}
+    compute, epoch = features.compute_image_features, train_mod.train_epoch
+
+    def spy_compute(*a, **k):
+        seen["features"] = torch.get_num_threads()
+        return compute(*a, **k)
+
+    def spy_epoch(*a, **k):
+        seen.setdefault("train", torch.get_num_threads())
+        return epoch(*a, **k)
+
+    monkeypatch.setattr(features, "compute_image_features", spy_compute)
+    monkeypatch.setattr(train_mod, "train_epoch", spy_epoch)
+    saved = torch.get_num_threads()
+    try:
+        argv = ["train", "--data", str(demos), "--controller", "resnet", "--out", str(tmp_path / "run"),
+                "--encoder-weights", "random", "--epochs", "1", "--quiet", *threads_flag]
+        assert main(argv) == 0
+    finally:
+        torch.set_num_threads(saved)
+    assert seen == {"features": feature_threads, "train": 1}

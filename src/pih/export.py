@@ -26,7 +26,6 @@ from __future__ import annotations
 import functools
 import io
 import json
-import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -202,10 +201,9 @@ def deployment_threads() -> int:
     on the 2-core benchmark machine, batch-1 latency is ~1.7 ms on 2 threads against ~3 ms on one
     (``make bench``, policy). Rollouts in parallel workers pass ``threads=1`` instead.
     """
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+    from pih.threads import available_cores
+
+    return available_cores()
 
 
 def session_options(threads: int | None = None, optimization: str = "all"):

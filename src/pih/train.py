@@ -159,10 +159,13 @@ def array_keys(spec: ControllerSpec, cfg: TrainConfig) -> list[str]:
 
 
 def load_data(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, weights: EncoderWeights | None,
-              encoder: ImageEncoder | None, fingerprint: str, progress: bool) -> TrainingData:
-    """The three splits as tensors, with cached image features (frozen encoder) or raw images
-    (finetune), their K-step windows, and the train-split tensors for normalisation."""
-    cached = feats.image_features(cfg.data, weights, encoder, fingerprint, progress) if spec.image else None
+              encoder: ImageEncoder | None, fingerprint: str, progress: bool,
+              feature_threads: int | None = None) -> TrainingData:
+    """The three splits as tensors, with cached image features (frozen encoder; computed on
+    ``feature_threads`` torch threads when not cached) or raw images (finetune), their K-step
+    windows, and the train-split tensors for normalisation."""
+    cached = (feats.image_features(cfg.data, weights, encoder, fingerprint, progress, threads=feature_threads)
+              if spec.image else None)
     splits = {}
     for name, read in dataset.splits.items():
         features = feats.split_features(cached, read.demos) if cached is not None else None
@@ -435,9 +438,10 @@ def _build_model(cfg: TrainConfig, spec: ControllerSpec, encoder: ImageEncoder |
 
 
 def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, weights: EncoderWeights | None,
-              encoder: ImageEncoder | None, eef_net: ControllerNet | None, fingerprint: str, progress: bool) -> _Run:
+              encoder: ImageEncoder | None, eef_net: ControllerNet | None, fingerprint: str, progress: bool,
+              feature_threads: int | None) -> _Run:
     device = _device(cfg, spec)
-    data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress)
+    data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress, feature_threads)
     model = _build_model(cfg, spec, encoder, data).to(device)
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -543,8 +547,12 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
     return summary
 
 
-def train(cfg: TrainConfig, progress: bool = True) -> Path:
+def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None = None) -> Path:
     """Train ``cfg.controller`` on ``cfg.data`` and write the run folder ``cfg.out`` (returned).
+
+    ``feature_threads``: torch threads for computing image features that are not cached yet
+    (None: the caller's setting, which training uses too). The results do not depend on it
+    beyond fp32 rounding of the features.
 
     Raises :class:`PihError` for a wrong controller name, a dataset without the keys the
     controller needs, a missing EEf for K > 1, an existing ``out`` without resume/force, or
@@ -567,7 +575,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     else:
         write_json(cfg.out / CONFIG_FILE, header)
     encoder = weights.build() if weights is not None else None
-    run = _make_run(cfg, spec, dataset, weights, encoder, eef_net, fingerprint, progress)
+    run = _make_run(cfg, spec, dataset, weights, encoder, eef_net, fingerprint, progress, feature_threads)
     loop, best = LoopState(), {}
     if resuming and (cfg.out / STATE_FILE).is_file():
         loop, best = _load_state(cfg.out, run.model, run.optimizer, run.generator)

@@ -49,8 +49,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")
     p.add_argument("--threads", type=int, metavar="N",
                    help="torch intra-op threads (default: 1 with the frozen encoder, where the small MLPs train "
-                        "fastest on one thread and a busy machine does not slow them down; torch's default with "
-                        "--finetune)")
+                        "fastest on one thread and a busy machine does not slow them down, while features not yet "
+                        "cached are computed on every core; torch's default with --finetune)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -76,6 +76,13 @@ def _set_threads(args: argparse.Namespace) -> None:
         torch.set_num_threads(threads)
 
 
+def _feature_threads(args: argparse.Namespace) -> int | None:
+    """Every core for the feature pass (large convolutions) unless ``--threads`` says otherwise."""
+    from pih.threads import available_cores
+
+    return None if args.threads is not None else available_cores()
+
+
 def run(args: argparse.Namespace) -> int:
     """Train as ``args`` say; print the one-line summary; exit status 0."""
     from pih.io import read_json
@@ -83,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     _set_threads(args)
-    out = train(cfg, progress=not args.quiet)
+    out = train(cfg, progress=not args.quiet, feature_threads=_feature_threads(args))
     s = read_json(out / SUMMARY_FILE, what="run summary")
     print(f"trained {s['controller']} K={s['horizon']}: best epoch {s['best_epoch']}/{s['epochs_run']}, "
           f"valid {s['valid_loss']:.4g} {s['loss_unit']}, test {s['test_loss']:.4g} {s['loss_unit']} "

@@ -26,6 +26,7 @@ from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import atomic_path, locked, remove_stale
 from pih.paths import cache_dir
+from pih.threads import torch_threads
 from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256, inference_encoder
 
 
@@ -70,13 +71,14 @@ def feature_cache_path(fingerprint: str, weights: EncoderWeights) -> Path:
 
 def image_features(path: Path, weights: EncoderWeights, encoder: ImageEncoder | None = None,
                    fingerprint: str | None = None, progress: bool = True,
-                   batch_size: int = 256) -> dict[str, torch.Tensor]:
+                   batch_size: int = 256, threads: int | None = None) -> dict[str, torch.Tensor]:
     """Features f^I (T, 512) float32 of every demo in the file's masks, keyed by demo name.
 
     Read from the cache when present; otherwise computed with ``encoder`` (built from
     ``weights`` when None) in eval mode and written to the cache atomically. Computing holds a
     lock on the cache entry, so two processes that need the same features compute them once, and
-    the holder removes what a killed earlier write left behind.
+    the holder removes what a killed earlier write left behind. ``threads``: torch threads while
+    computing (None: as they are).
     """
     path = Path(path)
     fingerprint = fingerprint or dataset_fingerprint(path)
@@ -85,7 +87,8 @@ def image_features(path: Path, weights: EncoderWeights, encoder: ImageEncoder | 
         with locked(target.with_name(target.name + ".lock")):
             if not target.is_file():
                 remove_stale(target)
-                features = compute_image_features(path, encoder or weights.build(), progress, batch_size)
+                with torch_threads(threads):
+                    features = compute_image_features(path, encoder or weights.build(), progress, batch_size)
                 _save_features(target, features, path, fingerprint, weights)
                 return features
     from safetensors.torch import load_file
