@@ -131,13 +131,13 @@ def time_in_rounds(paths: dict[str, tuple[int, Act]], rows: list, calls: int = C
                    block: int = BLOCK) -> dict[str, Timings]:
     """Wall and CPU seconds per call of every path: ``calls / block`` rounds, each timing every
     path for ``block`` consecutive calls (after ``WARMUP`` calls per path in the first round)."""
+    from pih.threads import torch_threads
+
     times = {name: Timings([], []) for name in paths}
     wall, cpu = time.perf_counter, time.thread_time
-    saved = torch.get_num_threads()
-    try:
-        for r in range(calls // block):
-            for name, (threads, act) in paths.items():
-                torch.set_num_threads(threads)
+    for r in range(calls // block):
+        for name, (threads, act) in paths.items():
+            with torch_threads(threads):
                 if r == 0:
                     for i in range(WARMUP):
                         act(rows[i % len(rows)])
@@ -146,8 +146,6 @@ def time_in_rounds(paths: dict[str, tuple[int, Act]], rows: list, calls: int = C
                     act(rows[i % len(rows)])
                     times[name].cpu.append(cpu() - c)
                     times[name].wall.append(wall() - w)
-    finally:
-        torch.set_num_threads(saved)
     return times
 
 
@@ -180,12 +178,10 @@ def flop_bound() -> Figure:
     """The batch-1 ResNet18 forward at the one-thread dense matmul rate: what one core cannot beat in fp32."""
     from bench_encoder import matmul_gflops, resnet18_flops
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    from pih.threads import torch_threads
+
+    with torch_threads(1):
         gflops = matmul_gflops(n=1024, repeats=20)
-    finally:
-        torch.set_num_threads(threads)
     flops = resnet18_flops()
     return Figure("batch-1 ResNet18 forward at the 1-thread matmul rate (lower bound)", flops / gflops / 1e6, "ms",
                   note=f"{flops / 1e9:.2f} GFLOP / {gflops:.0f} GFLOP/s (fp32, one core)")

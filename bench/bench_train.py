@@ -18,9 +18,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import torch
 
@@ -32,6 +30,7 @@ REAL_EPOCHS = 5
 PAPER_DEMOS = 1000
 SYNTH_EPOCHS = 3
 from pih.study.presets import PRESETS  # noqa: E402
+from pih.threads import torch_threads  # noqa: E402
 
 MAX_EPOCHS = PRESETS["paper"].epochs
 """Epochs of a paper-preset training run (the most; early stopping ends sooner)."""
@@ -124,16 +123,6 @@ def finetune_images_per_second() -> float:
     start = time.perf_counter()
     train_epoch(model, optimizer, timed, cfg, None, generator)
     return len(timed) / (time.perf_counter() - start)
-
-
-@contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    saved = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(saved)
 
 
 def run() -> list[Figure]:

@@ -51,8 +51,9 @@ def remove_stale(target: str | Path) -> int:
 
 
 @contextlib.contextmanager
-def locked(lock_file: str | Path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``lock_file`` (created if missing) for the block.
+def locked(lock_file: str | Path, blocking: bool = True) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``lock_file`` (created if missing) for the block; yields
+    True, or False at once when ``blocking`` is off and another holder has it.
 
     The kernel releases it when the holder dies, so a killed process never leaves a lock behind.
     """
@@ -60,10 +61,14 @@ def locked(lock_file: str | Path) -> Iterator[None]:
 
     lock_file = Path(lock_file)
     lock_file.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o666)  # the umask applies
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        yield True
     finally:
         os.close(fd)
 

@@ -26,8 +26,8 @@ from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import atomic_path, locked, remove_stale
 from pih.paths import cache_dir
-from pih.threads import torch_threads
 from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256, inference_encoder
+from pih.threads import torch_threads
 
 
 @dataclass(frozen=True)
@@ -146,12 +146,12 @@ def compute_image_features(path: Path, encoder: ImageEncoder, progress: bool = T
 
     out: dict[str, torch.Tensor] = {}
     with open_demos(path) as demos, torch.inference_mode():
-        names = _masked_demos(demos)
-        total = sum(demos.num_samples(n) for n in names)
-        shape = tuple(demos.array(names[0], "image").shape[1:]) if names else (60, 60, 3)
-        encoder_fn, _ = inference_encoder(encoder, shape)
+        total = sum(demos.num_samples(n) for n in _masked_demos(demos))
         bar = tqdm(total=total, desc="image features", unit="img", disable=not progress, leave=False)
+        encoder_fn = None
         for owners, images in _image_batches(demos, batch_size):
+            if encoder_fn is None:  # traced at the file's image size
+                encoder_fn, _ = inference_encoder(encoder, images.shape[1:])
             feats = torch.cat([encoder_fn(torch.from_numpy(chunk)) for chunk in _chunks(images, batch_size)])
             _scatter(out, owners, feats)
             bar.update(len(images))

@@ -23,7 +23,6 @@ rerun whose key differs from an interrupted attempt's starts that output over (`
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import os
@@ -35,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from pih.errors import PihError
-from pih.io import read_json, write_json
+from pih.io import locked, read_json, write_json
 from pih.provenance import git_commit
 from pih.study.paper_table import CONTROLLER_ORDER, HORIZONS, network_id, paper_row
 from pih.study.presets import StudySettings
@@ -279,20 +278,9 @@ class Store:
                 out.append(json.loads(line))
         return out
 
-    @contextlib.contextmanager
-    def lock(self, name: str, blocking: bool = True) -> Iterator[bool]:
+    def lock(self, name: str, blocking: bool = True) -> contextlib.AbstractContextManager[bool]:
         """Hold the flock of ``name`` (yields False when ``blocking`` is off and it is taken)."""
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.folder / f"{safe_name(name)}.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
-            except BlockingIOError:
-                yield False
-                return
-            yield True
-        finally:
-            os.close(fd)
+        return locked(self.folder / f"{safe_name(name)}.lock", blocking)
 
 
 def _now() -> str:
