@@ -207,8 +207,9 @@ def test_bad_reset_options_raise_pih_error(env: PegInHoleEnv, options: dict, mes
 # ------------------------------------------------------------------ info
 def test_info_carries_the_documented_keys_and_meanings(env: PegInHoleEnv) -> None:
     _, info = env.reset(seed=0, options={"peg_offset": (0.0, 0.0)})
-    assert set(info) == {"outcome", "depth", "peak_force", "hole_position", "phase"}
+    assert set(info) == {"outcome", "paper_outcome", "protective_stop", "depth", "peak_force", "hole_position", "phase"}
     assert (info["outcome"], info["depth"], info["peak_force"], info["phase"]) == ("no_contact", 0.0, 0.0, "approach")
+    assert (info["paper_outcome"], info["protective_stop"]) == ("no_contact", False)
     hole = info["hole_position"]
     assert hole.shape == (3,)
     platform = env.data.xpos[env.model.body("platform").id]
@@ -224,6 +225,7 @@ def test_info_carries_the_documented_keys_and_meanings(env: PegInHoleEnv) -> Non
         if terminated:
             break
     assert seen[0] == ("approach", "no_contact") and seen[-1] == ("insert", "full")
+    assert (info["paper_outcome"], info["protective_stop"]) == ("full", False)
     phases = [PHASES.index(p) for p, _ in seen]
     assert phases == sorted(phases)
 
@@ -437,3 +439,25 @@ def test_env_does_not_leak_mujoco_state_between_episodes(env: PegInHoleEnv) -> N
     assert env.data.time == 0.0 and not env.data.qvel.any()
     assert obs["ft"][2] == pytest.approx(env.config.scene.peg_mass * 9.81, abs=1e-6)
     assert mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, "platform") == env._platform
+
+
+# ------------------------------------------------------------------ same start under every protocol
+@pytest.mark.parametrize("seed", [0, 123, 2**31 + 7])
+def test_one_seed_gives_the_same_relative_start_under_every_hole_option(env: PegInHoleEnv, seed: int) -> None:
+    starts, holes = [], []
+    for hole in ("fixed", "random", (0.45, -0.07), "random"):
+        obs, info = env.reset(seed=seed, options={"hole": hole})
+        starts.append(env.tip() - info["hole_position"])
+        holes.append(info["hole_position"])
+    for start in starts[1:]:
+        np.testing.assert_allclose(start, starts[0], atol=1e-12)  # offset and height above the rim
+    assert np.abs(starts[0][:2]).max() <= env.config.start_half_size
+    assert starts[0][2] == pytest.approx(env.config.start_height, abs=1e-3)
+    np.testing.assert_array_equal(holes[1], holes[3])  # the random hole is a function of the seed
+    assert not np.allclose(holes[1], holes[0])
+
+
+def test_a_given_peg_offset_leaves_the_random_hole_unchanged(env: PegInHoleEnv) -> None:
+    _, drawn = env.reset(seed=5, options={"hole": "random"})
+    _, given = env.reset(seed=5, options={"hole": "random", "peg_offset": (0.01, 0.0)})
+    np.testing.assert_array_equal(drawn["hole_position"], given["hole_position"])

@@ -13,8 +13,8 @@ import pytest
 from pih.cli import main
 from pih.envs.outcomes import OUTCOMES
 from pih.evaluate import (
-    CheckpointSource, EvalSettings, ExpertSource, StatelessPolicy, chunks, episode_seed, evaluate, run_chunk,
-    strip_timing,
+    TRACE_COLUMNS, TRACE_SUCCESSES, CheckpointSource, EvalSettings, ExpertSource, StatelessPolicy, chunks,
+    episode_seed, evaluate, run_chunk, strip_timing,
 )
 
 
@@ -56,17 +56,22 @@ def test_record_schema_and_summary() -> None:
     record = json.loads(json.dumps(_expert()))  # JSON-able as it is
     assert {"checkpoint", "hole", "seed", "episodes", "summary"} <= set(record)
     assert record["hole"] == "random" and record["seed"] == 3 and "wall_s" in record["timing"]
-    keys = {"episode", "seed", "outcome", "steps", "depth", "peak_force", "hole_position", "ee"}
+    keys = {"episode", "seed", "outcome", "paper_outcome", "protective_stop", "steps", "depth", "peak_force",
+            "hole_position", "ee"}
     for i, episode in enumerate(record["episodes"]):
-        assert set(episode) == keys
+        assert set(episode) == keys  # no trace unless asked for
         assert episode["episode"] == i and episode["seed"] == episode_seed(3, i)
         assert episode["outcome"] in OUTCOMES and len(episode["ee"]) == episode["steps"] + 1
+        assert (episode["paper_outcome"], episode["protective_stop"]) == ("full", False)
         assert len(episode["hole_position"]) == 3 and all(len(p) == 3 for p in episode["ee"])
     summary = record["summary"]
     assert set(summary["counts"]) == set(OUTCOMES) == set(summary["percent"])
     assert summary["n"] == 4 and sum(summary["counts"].values()) == 4
     assert sum(summary["percent"].values()) == pytest.approx(100.0)
     assert summary["counts"]["full"] == 4  # the expert, told the hole position, inserts everywhere
+    assert summary["paper"] == {"counts": {"full": 4, "partial": 0, "touch": 0, "no_contact": 0},
+                                "percent": {"full": 100.0, "partial": 0.0, "touch": 0.0, "no_contact": 0.0},
+                                "protective_stop": 0}
     holes = {tuple(e["hole_position"]) for e in record["episodes"]}
     assert len(holes) == 4  # randomised
 
@@ -217,3 +222,85 @@ def test_cli_evaluates_an_exported_onnx_file(checkpoint: Path, tmp_path: Path, c
     capsys.readouterr()
     err = _one_line_error(["eval", "--onnx", str(tmp_path / "missing.onnx"), "--no-progress"], capsys)
     assert "does not exist" in err
+
+
+# ------------------------------------------------------------------ traces
+def _without_traces(record: dict) -> dict:
+    out = strip_timing(record)
+    out["episodes"] = [{k: v for k, v in e.items() if k != "trace"} for e in out["episodes"]]
+    out["settings"] = {k: v for k, v in out["settings"].items() if k != "trace"}
+    return out
+
+
+def test_traces_record_every_step_and_change_no_outcome() -> None:
+    traced = _expert(trace="all")
+    assert _without_traces(traced) == _without_traces(_expert())
+    for episode in traced["episodes"]:
+        trace, steps = episode["trace"], episode["steps"]
+        assert set(trace) == set(TRACE_COLUMNS)
+        for column, values in trace.items():
+            assert len(values) == (steps if column in ("commanded", "applied") else steps + 1), column
+        tip, ee = np.asarray(trace["tip"]), np.asarray(episode["ee"]) * 1000.0
+        np.testing.assert_allclose(tip, ee, atol=2e-3)  # mm; the observation is float32
+        hole = np.asarray(episode["hole_position"]) * 1000.0
+        np.testing.assert_allclose(trace["lateral_error"], np.hypot(*(tip[:, :2] - hole[:2]).T), atol=1e-3)
+        applied, setpoint = np.asarray(trace["applied"]), np.asarray(trace["setpoint"])
+        np.testing.assert_allclose(applied, np.diff(setpoint, axis=0), atol=2e-4)
+        np.testing.assert_allclose(applied, np.clip(trace["commanded"], -2.0, 2.0), atol=2e-4)  # in reach: the clip
+        assert trace["contact"][0] == 0 and max(trace["contact"]) == 1
+        assert trace["depth"][-1] >= 12.0  # full insertion, mm
+
+
+@dataclasses.dataclass(frozen=True)
+class _FunctionSource:
+    """A :class:`pih.evaluate.PolicySource` of a stateless function of ``ft`` and ``ee``."""
+
+    fn: object
+
+    def describe(self) -> str:
+        return "function"
+
+    def name(self) -> str:
+        return "function"
+
+    def env_config(self):
+        from pih.envs.peg_in_hole import EnvConfig
+
+        return EnvConfig()
+
+    def goal_independent(self) -> bool:
+        return False
+
+    def keys(self) -> tuple[str, ...]:
+        return ("ft", "ee")
+
+    def load(self):
+        return StatelessPolicy(self.fn, keys=("ft", "ee"))
+
+
+def test_failures_mode_keeps_every_failure_and_the_first_successes() -> None:
+    hole = np.array([0.40, 0.0])  # the training location
+
+    def align_or_push(obs) -> np.ndarray:
+        """Starts below y = -1 mm push straight down (and fail on the surface); the others align
+        in the air, then descend (and insert)."""
+        ee = np.asarray(obs["ee"], dtype=float)
+        error = hole - ee[:, :2]
+        aligned = np.linalg.norm(error, axis=1) < 5e-5
+        lateral = np.clip(error, -0.002, 0.002) * ((ee[:, 1] >= -0.001) & ~aligned)[:, None]
+        down = np.where((ee[:, 1] < -0.001) | aligned, -0.002, 0.0)
+        return np.column_stack([lateral, down])
+
+    settings = EvalSettings(episodes=12, hole="fixed", seed=0, batch=12, max_steps=60, trace="failures")
+    record = evaluate(_FunctionSource(align_or_push), settings)
+    failed = [e for e in record["episodes"] if e["outcome"] != "full"]
+    full = [e for e in record["episodes"] if e["outcome"] == "full"]
+    assert failed and all("trace" in e for e in failed) and len(full) > TRACE_SUCCESSES
+    assert [("trace" in e) for e in full] == [i < TRACE_SUCCESSES for i in range(len(full))]
+
+
+def test_unknown_trace_mode_is_a_pih_error() -> None:
+    from pih.errors import PihError
+
+    with pytest.raises(PihError, match="trace 'some'"):
+        EvalSettings(trace="some")

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads; registers the env)
 import pytest
 
-from pih.envs.outcomes import OUTCOMES, EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal
+from pih.envs.outcomes import (
+    OUTCOMES, PAPER_GRADES, EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal, paper_grade,
+)
 from pih.errors import PihError
 
 T = OutcomeThresholds()
@@ -91,3 +93,53 @@ def test_only_full_and_force_abort_end_an_episode() -> None:
 def test_invalid_thresholds_raise_pih_error(kwargs: dict) -> None:
     with pytest.raises(PihError, match="invalid outcome setting"):
         OutcomeThresholds(**kwargs)
+
+
+# ------------------------------------------------------------------ time order within a period
+def _fold(*windows: tuple[float, float]) -> EpisodeProgress:
+    """Fold (depth m, force N) windows in the given (time) order, in contact."""
+    p = EpisodeProgress()
+    for depth, force in windows:
+        p = p.update(depth=depth, force=force, contact=True, thresholds=T)
+    return p
+
+
+def test_full_depth_before_the_stop_trips_is_full() -> None:
+    p = _fold((0.008, 20.0), (T.full_depth, 30.0), (T.full_depth + 0.001, T.force_limit + 20.0))
+    assert classify(p, T) is Outcome.FULL and not p.aborted and paper_grade(p, T) == "full"
+    assert p.peak_force == 30.0  # the window after the end is not folded in
+
+
+def test_the_stop_tripping_before_full_depth_is_force_abort() -> None:
+    p = _fold((0.008, 20.0), (0.010, T.force_limit + 5.0), (T.full_depth + 0.001, 10.0))
+    assert classify(p, T) is Outcome.FORCE_ABORT and p.aborted
+    assert p.max_depth == 0.010  # nothing after the stop counts
+
+
+def test_full_depth_in_the_window_that_trips_the_stop_is_full() -> None:
+    p = _fold((0.008, 20.0), (T.full_depth, T.force_limit + 5.0))
+    assert classify(p, T) is Outcome.FULL and not p.aborted
+
+
+# ------------------------------------------------------------------ the paper's grades
+def test_paper_grades_are_the_papers_classes() -> None:
+    assert PAPER_GRADES == ("full", "partial", "touch", "no_contact")
+
+
+@pytest.mark.parametrize(
+    ("progress", "grade", "stop"),
+    [
+        (EpisodeProgress(touched=True, max_depth=T.full_depth), "full", False),
+        (EpisodeProgress(touched=True, max_depth=0.004), "partial", False),  # entered, stuck
+        (EpisodeProgress(touched=True, max_depth=0.004, aborted=True), "partial", True),  # entered, then stopped
+        (EpisodeProgress(touched=True, max_depth=T.entry_depth, aborted=True), "touch", True),  # stopped on the rim
+        (EpisodeProgress(touched=True), "touch", False),
+        (EpisodeProgress(), "no_contact", False),
+    ],
+)
+def test_paper_grade_counts_where_the_peg_got_and_flags_the_stop(progress: EpisodeProgress, grade: str,
+                                                                  stop: bool) -> None:
+    assert paper_grade(progress, T) == grade
+    assert progress.aborted is stop
+    if stop:
+        assert classify(progress, T) is Outcome.FORCE_ABORT

@@ -56,6 +56,13 @@ _EVAL_STREAM = 0x6576616C
 EE_DECIMALS = 6
 """Trajectories are stored rounded to 1e-6 m (a micrometre, far below the 0.35 mm radial gap)."""
 
+TRACE_MODES: tuple[str, ...] = ("off", "all", "failures")
+"""``EvalSettings.trace``: no traces, every episode's, or every failed episode's plus the first
+:data:`TRACE_SUCCESSES` full insertions (by episode index) for comparison."""
+TRACE_SUCCESSES = 3
+TRACE_DECIMALS = 4
+"""Trace lengths are stored in mm to 1e-4 mm (0.1 micrometre), forces in N to 1e-4 N."""
+
 
 # ---------------------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
@@ -74,8 +81,12 @@ class EvalSettings:
     """Truncate episodes after this many steps; None keeps the env's time limit (150 steps)."""
     peg_offset: tuple[float, float] | None = None
     """Fixed initial tip offset (dx, dy) from the hole centre, m; None draws it per episode."""
+    trace: str = "off"
+    """Per-step traces in the record (:data:`TRACE_MODES`); they never change the outcomes."""
 
     def __post_init__(self) -> None:
+        if self.trace not in TRACE_MODES:
+            raise PihError(f"invalid eval setting: trace {self.trace!r}; use one of {', '.join(TRACE_MODES)}")
         if self.episodes < 1:
             raise PihError(f"invalid eval setting: episodes must be >= 1, got {self.episodes}")
         if self.batch < 1:
@@ -333,29 +344,94 @@ def check_compatible(trained: EnvConfig, target: EnvConfig, keys: Sequence[str],
 # ---------------------------------------------------------------------------------------- records
 @dataclass
 class EpisodeRecord:
-    """One insertion: outcome (one of :data:`pih.envs.outcomes.OUTCOMES`), steps taken, final tip
-    depth below the rim (m), peak contact force (N), hole position (3,) m and the measured tip
-    trajectory ``ee`` (steps + 1, 3), m, base frame (initial observation first)."""
+    """One insertion: outcome (one of :data:`pih.envs.outcomes.OUTCOMES`), the paper's grade of it
+    (``paper_outcome``, one of :data:`pih.envs.outcomes.PAPER_GRADES`) and whether the protective
+    stop tripped, steps taken, final tip depth below the rim (m), peak contact force (N), hole
+    position (3,) m, the measured tip trajectory ``ee`` (steps + 1, 3), m, base frame (initial
+    observation first), and the per-step ``trace`` when one was kept (:func:`trace_columns`)."""
 
     episode: int
     seed: int
     outcome: str
+    paper_outcome: str
+    protective_stop: bool
     steps: int
     depth: float
     peak_force: float
     hole_position: list[float]
     ee: list[list[float]]
+    trace: dict | None = None
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["trace"] is None:
+            del d["trace"]
+        return d
 
 
-def summarize(outcomes: Sequence[str]) -> dict:
-    """``{"n", "counts", "percent"}`` over ``outcomes``, every outcome class present as a key."""
-    n = len(outcomes)
-    counts = {o: sum(1 for x in outcomes if x == o) for o in OUTCOMES}
-    percent = {o: (100.0 * c / n if n else 0.0) for o, c in counts.items()}
-    return {"n": n, "counts": counts, "percent": percent}
+def summarize(outcomes: Sequence[str], paper_outcomes: Sequence[str] | None = None,
+              stops: Sequence[bool] | None = None) -> dict:
+    """``{"n", "counts", "percent"}`` over ``outcomes``, every outcome class present as a key; with
+    ``paper_outcomes`` also ``"paper": {"counts", "percent"}`` over the paper's grades and, with
+    ``stops``, ``"paper"["protective_stop"]`` (count of episodes the stop ended)."""
+    from pih.envs.outcomes import PAPER_GRADES
+
+    def tally(values: Sequence[str], classes: Sequence[str]) -> tuple[dict, dict]:
+        counts = {o: sum(1 for x in values if x == o) for o in classes}
+        return counts, {o: (100.0 * c / len(values) if values else 0.0) for o, c in counts.items()}
+
+    counts, percent = tally(outcomes, OUTCOMES)
+    out: dict[str, Any] = {"n": len(outcomes), "counts": counts, "percent": percent}
+    if paper_outcomes is not None:
+        pc, pp = tally(paper_outcomes, PAPER_GRADES)
+        out["paper"] = {"counts": pc, "percent": pp}
+        if stops is not None:
+            out["paper"]["protective_stop"] = int(sum(bool(x) for x in stops))
+    return out
+
+
+TRACE_COLUMNS: dict[str, str] = {
+    "tip": "(T+1, 3) mm, base frame: the true peg tip after reset and after every step",
+    "setpoint": "(T+1, 3) mm, base frame: the servo's set-point",
+    "ft": "(T+1, 6) N, N*m: the F/T observation the policy saw",
+    "depth": "(T+1,) mm below the rim while within the hole's radius of its axis, else 0",
+    "lateral_error": "(T+1,) mm: horizontal distance of the tip from the hole axis",
+    "contact": "(T+1,) 0/1: the peg touches something",
+    "contact_force": "(T+1,) N: period-mean contact force (sensor less weight)",
+    "commanded": "(T, 3) mm: the policy's action before the env's clip",
+    "applied": "(T, 3) mm: the set-point change the servo made (after the clip and reach limits)",
+}
+"""What a trace holds, column by column (row ``t`` is after step ``t``; row 0 after reset)."""
+
+
+def _mm(v: Any) -> list[float] | float:
+    a = np.round(np.asarray(v, dtype=float) * 1000.0, TRACE_DECIMALS)
+    return a.tolist()
+
+
+def _trace_row(env: Any, obs: Mapping[str, np.ndarray]) -> dict:
+    state = env.unwrapped.trace_state()
+    return {"tip": _mm(state["tip"]), "setpoint": _mm(state["setpoint"]),
+            "ft": np.round(np.asarray(obs["ft"], dtype=float), TRACE_DECIMALS).tolist(),
+            "depth": _mm(state["depth"]), "lateral_error": _mm(state["lateral_error"]),
+            "contact": int(state["contact"]), "contact_force": round(state["contact_force"], TRACE_DECIMALS)}
+
+
+def _append_trace(trace: dict, row: Mapping[str, Any]) -> None:
+    for k, v in row.items():
+        trace.setdefault(k, []).append(v)
+
+
+def _prune_traces(records: list[EpisodeRecord], mode: str) -> None:
+    """Under ``failures`` keep every failed episode's trace and the first successes' only."""
+    if mode != "failures":
+        return
+    kept = 0
+    for r in sorted(records, key=lambda r: r.episode):
+        if r.outcome == "full":
+            kept += 1
+            if kept > TRACE_SUCCESSES:
+                r.trace = None
 
 
 # ---------------------------------------------------------------------------------------- rollout
@@ -370,14 +446,16 @@ class _Slot:
     info: dict
     ee: list = field(default_factory=list)
     frames: list = field(default_factory=list)
+    trace: dict | None = None
     steps: int = 0
     done: bool = False
 
     def record(self) -> EpisodeRecord:
         return EpisodeRecord(
-            episode=self.episode, seed=self.seed, outcome=str(self.info["outcome"]), steps=self.steps,
-            depth=float(self.info["depth"]), peak_force=float(self.info["peak_force"]),
-            hole_position=[float(v) for v in self.info["hole_position"]], ee=self.ee,
+            episode=self.episode, seed=self.seed, outcome=str(self.info["outcome"]),
+            paper_outcome=str(self.info["paper_outcome"]), protective_stop=bool(self.info["protective_stop"]),
+            steps=self.steps, depth=float(self.info["depth"]), peak_force=float(self.info["peak_force"]),
+            hole_position=[float(v) for v in self.info["hole_position"]], ee=self.ee, trace=self.trace,
         )
 
 
@@ -398,6 +476,9 @@ def _start(env: Any, episode: int, settings: EvalSettings, policy: BatchPolicy, 
     info = {**info, "max_step": env.unwrapped.config.max_step}
     policy.reset(episode, obs, info)
     slot = _Slot(env=env, episode=episode, seed=seed, obs=obs, info=info, ee=[_ee_row(obs)])
+    if settings.trace != "off":
+        slot.trace = {}
+        _append_trace(slot.trace, _trace_row(env, obs))
     if video:
         slot.frames.append(_video_frame(env, obs))
     return slot
@@ -430,10 +511,14 @@ def _check_actions(actions: np.ndarray, running: Sequence[_Slot]) -> np.ndarray:
 
 
 def _advance(slot: _Slot, action: np.ndarray, max_steps: int | None, video: bool) -> None:
+    before = slot.env.unwrapped.robot.setpoint(slot.env.unwrapped.data) if slot.trace is not None else None
     obs, _, terminated, truncated, info = slot.env.step(action)
     slot.steps += 1
     slot.obs, slot.info = obs, {**slot.info, **info}
     slot.ee.append(_ee_row(obs))
+    if slot.trace is not None:
+        after = slot.env.unwrapped.robot.setpoint(slot.env.unwrapped.data)
+        _append_trace(slot.trace, {**_trace_row(slot.env, obs), "commanded": _mm(action), "applied": _mm(after - before)})
     if video:
         slot.frames.append(_video_frame(slot.env, obs))
     slot.done = bool(terminated or truncated or (max_steps is not None and slot.steps >= max_steps))
@@ -611,6 +696,7 @@ def evaluate(
                 records = _run_in_pool(source, target, settings, workers, video_dir, tick)
         except PolicyOutputError as exc:
             raise PolicyOutputError(f"{source.describe()}: {exc}") from exc
+    _prune_traces(records, settings.trace)
     return _record(source, settings, target, records, {
         "started_at": started.isoformat(timespec="seconds"), "wall_s": round(time.perf_counter() - t0, 3),
         "workers": max(1, workers),
@@ -633,7 +719,8 @@ def _record(source: PolicySource, settings: EvalSettings, env_config: EnvConfig,
         "hole": settings.to_dict()["hole"], "seed": settings.seed,
         "settings": settings.to_dict(), "env_config": env_config.to_dict(),
         "episodes": [r.to_dict() for r in records],
-        "summary": summarize([r.outcome for r in records]),
+        "summary": summarize([r.outcome for r in records], [r.paper_outcome for r in records],
+                             [r.protective_stop for r in records]),
         "provenance": provenance(),  # torch's version even where only the workers import it
         "timing": timing,
     }

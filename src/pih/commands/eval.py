@@ -29,6 +29,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--batch", type=int, default=10, help="envs stepped in lockstep per chunk (default 10; results depend on it)")
     p.add_argument("--max-steps", type=int, default=None, help="truncate episodes after this many steps (default: 150)")
+    p.add_argument("--trace", nargs="?", const="all", default="off", choices=("off", "all", "failures"),
+                   help="store per-step traces in the record: all episodes (--trace), only failures and a few "
+                        "successes (--trace failures); default off")
     p.add_argument("--env-config", type=Path, default=None,
                    help="JSON of an EnvConfig to evaluate in (default: the checkpoint's); its observations must match")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
@@ -91,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     source = _source(args)
     env_config = _env_config(args.env_config)
     settings = EvalSettings(episodes=args.episodes, hole=resolve_hole(args.hole, source), seed=args.seed,
-                            batch=args.batch, max_steps=args.max_steps)
+                            batch=args.batch, max_steps=args.max_steps, trace=args.trace)
     workers = args.workers or os.cpu_count() or 1
     record = evaluate(source, settings, workers=workers, env_config=env_config, video_dir=args.video,
                       progress=not args.no_progress)

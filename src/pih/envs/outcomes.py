@@ -1,8 +1,11 @@
 """Episode outcomes, as the paper's Table 2 counts them, plus the robot's protective stop.
 
 Classification is a pure function of an :class:`EpisodeProgress` so it can be tested on
-constructed states. Priority when several apply: ``force_abort`` > ``full`` > ``partial`` >
-``touch`` > ``no_contact``.
+constructed states. Progress is folded in time order, one protective-stop window (10 ms) at a
+time, and the first terminal event decides: a peg that reaches ``full_depth`` before the stop
+trips is ``full``, one that trips the stop first is ``force_abort``; both in the same window
+counts as ``full`` (the depth and the window's mean force are read at the same instant, the
+window's end, and the peg is in). After a terminal event further updates change nothing.
 
 - ``full``: the peg tip reached ``full_depth`` below the rim (the episode terminates).
 - ``partial``: the tip went more than ``entry_depth`` below the rim inside the hole (it aligned
@@ -11,6 +14,12 @@ constructed states. Priority when several apply: ``force_abort`` > ``full`` > ``
 - ``force_abort``: the contact force exceeded ``force_limit`` (the episode terminates, as the
   real robot's protective stop ends an experiment).
 - ``no_contact``: the peg never touched the platform.
+
+The paper's grades (:func:`paper_grade`) are coarser and count where the peg got, not why it
+stopped: ``full``; ``partial`` for a peg that entered the hole (deeper than ``entry_depth``) and
+did not reach ``full_depth``, whether it then stuck or tripped the protective stop; ``touch``
+for one that touched the platform without entering; ``no_contact``. The protective stop is a
+separate flag (``EpisodeProgress.aborted``).
 """
 
 from __future__ import annotations
@@ -62,14 +71,27 @@ class EpisodeProgress:
     """Largest contact force magnitude so far, N."""
     aborted: bool = False
 
+    def full(self, thresholds: OutcomeThresholds) -> bool:
+        """Whether the tip has reached ``full_depth``."""
+        return self.max_depth >= thresholds.full_depth
+
+    def ended(self, thresholds: OutcomeThresholds) -> bool:
+        """Whether a terminal event (full insertion or protective stop) has happened."""
+        return self.aborted or self.full(thresholds)
+
     def update(self, depth: float, force: float, contact: bool, thresholds: OutcomeThresholds) -> "EpisodeProgress":
-        """Fold in one observation of depth (m), contact force (N) and whether there is contact."""
+        """Fold in the next window, in time order: its end depth (m), its mean contact force (N)
+        and whether there was contact. A no-op once the episode has ended (the first terminal
+        event decides); reaching ``full_depth`` in the window that trips the stop counts as full."""
+        if self.ended(thresholds):
+            return self
+        max_depth = max(self.max_depth, depth)
         return replace(
             self,
             touched=self.touched or contact,
-            max_depth=max(self.max_depth, depth),
+            max_depth=max_depth,
             peak_force=max(self.peak_force, force),
-            aborted=self.aborted or force > thresholds.force_limit,
+            aborted=force > thresholds.force_limit and max_depth < thresholds.full_depth,
         )
 
 
@@ -84,6 +106,20 @@ def classify(progress: EpisodeProgress, thresholds: OutcomeThresholds) -> Outcom
     if progress.touched:
         return Outcome.TOUCH
     return Outcome.NO_CONTACT
+
+
+PAPER_GRADES: tuple[str, ...] = ("full", "partial", "touch", "no_contact")
+"""The paper's Table 2 grades (plus ``no_contact``, which its experiments never had)."""
+
+
+def paper_grade(progress: EpisodeProgress, thresholds: OutcomeThresholds) -> str:
+    """The paper's grade of an episode: where the peg got, whatever stopped it (see the module
+    docstring); the protective stop is ``progress.aborted``."""
+    if progress.max_depth >= thresholds.full_depth:
+        return "full"
+    if progress.max_depth > thresholds.entry_depth:
+        return "partial"
+    return "touch" if progress.touched else "no_contact"
 
 
 def is_terminal(outcome: Outcome) -> bool:

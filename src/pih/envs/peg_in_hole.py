@@ -25,10 +25,13 @@ Observation (dict):
 Reset: the hole is at the training location (``options={"hole": "fixed"}``, the default), drawn
 uniformly over a ``2 * hole_workspace_half`` square around it (``"random"``, default 200 mm), or
 given explicitly as ``(x, y)``. The peg tip starts uniformly in the 40 mm square around the hole
-centre, 20 mm above the rim (``options={"peg_offset": (dx, dy)}`` fixes it). The same seed gives
-the same episode, bit for bit.
+centre, 20 mm above the rim (``options={"peg_offset": (dx, dy)}`` fixes it). The start relative to
+the hole and the hole position come from separate random streams of the reset seed, so one seed
+gives the same relative start under every hole option (the study's paired comparisons across
+protocols rely on it). The same seed gives the same episode, bit for bit.
 
-``info``: ``outcome`` so far, ``depth`` (m below the rim while the tip is within the hole's
+``info``: ``outcome`` so far, ``paper_outcome`` (the paper's grade of it, see
+:func:`pih.envs.outcomes.paper_grade`), ``protective_stop`` (whether the stop tripped), ``depth`` (m below the rim while the tip is within the hole's
 radius of its axis, else 0), ``peak_force`` (N, the largest window mean so far),
 ``hole_position`` (x, y, z of the hole centre at the rim, base frame, m) and ``phase`` (contact
 phase from the state: ``approach`` before the first touch, ``align`` after it, ``insert`` once
@@ -50,7 +53,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from pih.envs.outcomes import EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal
+from pih.envs.outcomes import EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal, paper_grade
 from pih.errors import PihError
 from pih.sim.render import Camera, outside_camera, wrist_camera
 from pih.sim.robot import GRAVITY, CartesianServo
@@ -226,13 +229,15 @@ class PegInHoleEnv(gym.Env):
         Bad options raise :class:`PihError`."""
         super().reset(seed=seed)
         options = dict(options or {})
-        hole_xy = self._draw_hole(options.pop("hole", "fixed"))
+        start_rng, hole_rng = self._episode_streams()
+        hole_xy = self._draw_hole(options.pop("hole", "fixed"), hole_rng)
         offset = options.pop("peg_offset", None)
         if options:
             raise PihError(f"unknown reset options {sorted(options)}; use 'hole' and 'peg_offset'")
+        h = self.config.start_half_size
+        drawn = start_rng.uniform(-h, h, size=2)  # drawn even when given: streams stay aligned
         if offset is None:
-            h = self.config.start_half_size
-            offset = self.np_random.uniform(-h, h, size=2)
+            offset = drawn
         s = self.config.scene
         tip = np.array([hole_xy[0], hole_xy[1], s.platform_height + self.config.start_height])
         tip[:2] += self._check_offset(offset, tip)
@@ -260,14 +265,25 @@ class PegInHoleEnv(gym.Env):
             raise PihError(f"reset option peg_offset {off.tolist()} puts the peg out of the robot's reach {reach.tolist()}")
         return off
 
-    def _draw_hole(self, hole: Any) -> np.ndarray:
+    def _episode_streams(self) -> tuple[np.random.Generator, np.random.Generator]:
+        """The episode's start stream (peg offset relative to the hole) and hole stream.
+
+        Both are spawned from two words of ``np_random`` drawn at every reset whatever the
+        options, so one reset seed gives the same relative start under ``fixed``, ``random`` and
+        an explicit hole, and the same hole whether or not ``peg_offset`` is given; the sensor
+        noise goes on drawing from ``np_random`` itself.
+        """
+        words = self.np_random.integers(0, 2**63, size=2, dtype=np.int64)
+        return np.random.default_rng(int(words[0])), np.random.default_rng(int(words[1]))
+
+    def _draw_hole(self, hole: Any, rng: np.random.Generator) -> np.ndarray:
         train = np.asarray(self.config.scene.train_hole_xy, dtype=float)
         if isinstance(hole, str):
             if hole == "fixed":
                 return train
             if hole == "random":
                 w = self.config.hole_workspace_half
-                return train + self.np_random.uniform(-w, w, size=2)
+                return train + rng.uniform(-w, w, size=2)
             raise PihError(f"unknown hole option {hole!r}; use 'fixed', 'random' or an (x, y) position")
         try:
             xy = np.asarray(hole, dtype=float)
@@ -312,13 +328,15 @@ class PegInHoleEnv(gym.Env):
         return np.clip(a, -m, m)
 
     def _integrate(self) -> None:
-        """Run one control period of substeps, window by window, stopping after a window whose
-        mean contact force trips the protective stop; then fold the period into the progress."""
+        """Run one control period of substeps, window by window, folding each window into the
+        progress in time order and stopping after the first window that ends the episode (full
+        depth reached, or the mean contact force over the stop's limit)."""
         model, data, step = self.model, self.data, mujoco.mj_step
         wrenches, index = self._wrenches, self.ft_sensor.index
         source = data.sensordata if self._wrench_is_sensordata else None
-        limit, weight = self.config.outcomes.force_limit, float(self._peg_weight[2])
-        touched, peak, depth, end = self._progress.touched, 0.0, 0.0, 0
+        thresholds, weight = self.config.outcomes, float(self._peg_weight[2])
+        progress, end = self._progress, 0
+        touched = progress.touched
         for start, end in self._chunks:
             for i in range(start, end):  # hot loop: one physics substep and one sensor sample
                 step(model, data)
@@ -327,12 +345,11 @@ class PegInHoleEnv(gym.Env):
                     touched = True
             fx, fy, fz = wrenches[start:end, :3].sum(axis=0) / (end - start)
             force = math.hypot(fx, fy, fz - weight)
-            peak = max(peak, force)
-            depth = max(depth, self.depth())
-            if force > limit:
+            progress = progress.update(depth=self.depth(), force=force, contact=touched, thresholds=thresholds)
+            if progress.ended(thresholds):  # the first terminal event decides; physics stops there
                 break
         self._wrench = wrenches[:end].mean(axis=0)
-        self._progress = self._progress.update(depth=depth, force=peak, contact=touched, thresholds=self.config.outcomes)
+        self._progress = progress
 
     def _check_warnings(self) -> None:
         counts = self.data.warning.number
@@ -362,6 +379,22 @@ class PegInHoleEnv(gym.Env):
         (unfiltered; the protective stop uses window means, see the module docstring)."""
         return float(np.linalg.norm(self.ft_sensor.true_wrench(self.data)[:3] - self._peg_weight))
 
+    def lateral_error(self) -> float:
+        """Distance of the measured tip from the hole's axis in the horizontal plane (m)."""
+        tip = self.tip()
+        return math.hypot(tip[0] - self._hole[0], tip[1] - self._hole[1])
+
+    def trace_state(self) -> dict[str, Any]:
+        """What a per-step trace records besides the observation: the servo's ``setpoint`` (3,) m,
+        base frame; the true ``tip`` (3,) m; ``lateral_error`` (m) and ``depth`` (m, see
+        :meth:`depth`); ``contact`` (whether the peg touches anything now); ``contact_force``
+        (N, the last control period's mean wrench less the weight, the filtered reading)."""
+        return {
+            "setpoint": self.robot.setpoint(self.data), "tip": self.tip(), "lateral_error": self.lateral_error(),
+            "depth": self.depth(), "contact": bool(self.data.ncon > 0),
+            "contact_force": float(np.linalg.norm(self._wrench[:3] - self._peg_weight)),
+        }
+
     @property
     def hole_position(self) -> np.ndarray:
         """Hole centre at the rim (3,), base frame, m."""
@@ -390,6 +423,8 @@ class PegInHoleEnv(gym.Env):
     def _info(self) -> dict:
         return {
             "outcome": classify(self._progress, self.config.outcomes).value,
+            "paper_outcome": paper_grade(self._progress, self.config.outcomes),
+            "protective_stop": self._progress.aborted,
             "depth": self.depth(),
             "peak_force": self._progress.peak_force,
             "hole_position": self._hole.copy(),
