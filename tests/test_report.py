@@ -69,10 +69,17 @@ def test_goal_independence_agrees_with_the_controller_registry() -> None:
 
 # ------------------------------------------------------------------ rows and tables
 def _record(full: int, n: int = 20, touch: int | None = None) -> dict:
+    """``full`` full insertions, ``touch`` touches, the rest protective stops: the first of those
+    inside the hole (the paper's partial), the others on the surface (the paper's touch)."""
     touch = n - full if touch is None else touch
-    counts = {o: 0 for o in OUTCOMES}
-    counts.update(full=full, touch=touch, force_abort=n - full - touch)
-    return {"summary": {"n": n, "counts": counts, "percent": {o: 100.0 * c / n for o, c in counts.items()}}}
+    grades = ["full"] * full + ["touch"] * touch
+    outcomes = list(grades) + ["force_abort"] * (n - full - touch)
+    grades += ["partial"] + ["touch"] * (n - full - touch - 1) if n > full + touch else []
+    episodes = [{"episode": i, "outcome": o, "paper_outcome": g, "protective_stop": o == "force_abort"}
+                for i, (o, g) in enumerate(zip(outcomes, grades))]
+    counts = {o: outcomes.count(o) for o in OUTCOMES}
+    return {"episodes": episodes, "summary": {"n": n, "counts": counts,
+                                              "percent": {o: 100.0 * c / n for o, c in counts.items()}}}
 
 
 def _evals(seeds: int = 1) -> report.Evals:
@@ -89,8 +96,9 @@ def _evals(seeds: int = 1) -> report.Evals:
 
 
 def test_rows_pool_seeds_and_carry_the_random_protocol() -> None:
-    rows = report.build_rows(_evals(seeds=2))
+    rows = report.build_rows(_evals(seeds=2), {"2.4": [1.5, 2.5]})
     by_id = {r.network_id: r for r in rows}
+    assert by_id["2.4"].test_loss_1step == (1.5, 2.5) and by_id["1.1"].test_loss_1step == ()
     assert len(rows) == 23 and list(by_id)[:21] == [r.network_id for r in TABLE2]
     r = by_id["2.4"]  # goal independent: random hole, no extra column
     assert r.protocol == "random" and r.random is None and r.ours.n == 40
@@ -140,3 +148,36 @@ def test_figures_are_png(tmp_path) -> None:
     for p in (path, traj, loss):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report.read_metrics(run)[1] == {"epoch": 2.0, "train_loss": 1.0, "valid_loss": 1.5, "seconds": 0.1}
+
+
+def test_rows_count_the_episodes_of_their_records_and_grade_stops_as_the_paper() -> None:
+    """A row's percentages are its records' episodes counted, whatever the summaries say; a stop
+    inside the hole is the paper's partial, one on the surface its touch, both in the stop column."""
+    record = _record(12, touch=3)  # 12 full, 3 touch, 5 stops (1 inside the hole)
+    record["summary"]["counts"]["full"] = 20  # a stale summary must not be believed
+    evals = report.Evals()
+    evals.add("1.1", "random", record, seed=0)
+    (row,) = report.build_rows(evals)
+    assert (row.ours.n, row.ours.counts["full"], row.ours.counts["force_abort"]) == (20, 12, 5)
+    assert row.ours.paper_counts == {"full": 12, "partial": 1, "touch": 7, "no_contact": 0}
+    assert row.ours.stops == 5 and row.ours.stop_percent() == 25.0
+    md = report.table_markdown([row], [], "t", [])
+    line = next(x for x in md.splitlines() if x.startswith("| 1.1 "))
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert cells[5] == "**60** [39, 78]" and cells[7] == "5 / 35" and cells[8] == "25"
+    assert cells[10] == "0 / 15 / 25 / 0"
+    csv_row = report.csv_row(row)
+    assert (csv_row["paper_grade_partial_pct"], csv_row["protective_stop_pct"], csv_row["force_abort_pct"]) == \
+        ("5.0", "25.0", "25.0")
+
+
+def test_evals_give_paired_outcomes_by_training_seed_in_episode_order() -> None:
+    evals = report.Evals()
+    a, b = _record(1, n=3, touch=2), _record(2, n=3, touch=1)
+    a["episodes"].reverse()  # stored in any order: paired by the episode index
+    evals.add("1.4", "random", a, seed=2)
+    evals.add("1.4", "random", b, seed=0)
+    out = evals.outcomes("1.4", "random")
+    assert sorted(out) == [0, 2]
+    assert out[2].tolist() == [1.0, 0.0, 0.0] and out[0].tolist() == [1.0, 1.0, 0.0]
+    assert evals.outcomes("1.4", "fixed") == {}

@@ -104,7 +104,8 @@ def test_a_run_folder_is_loadable_by_pih_eval_and_reproduces_its_row(study, tmp_
     out = tmp_path / "again.json"
     subprocess.run([*PIH, "eval", "--checkpoint", str(root / "runs/2.4_resnet+ft"), "--episodes", str(s["episodes"]),
                     "--seed", str(s["eval_seed"]), "--max-steps", str(s["max_steps"]), "--batch", str(s["eval_batch"]),
-                    "--hole", "random", "--workers", "1", "--json", str(out), "--no-progress"], check=True, timeout=300)
+                    "--hole", "random", "--workers", "1", "--trace", s["trace"], "--json", str(out), "--no-progress"],
+                       check=True, timeout=300)
     again = json.loads(out.read_text())
     assert again["episodes"] == stored["episodes"] and again["summary"] == stored["summary"]
 

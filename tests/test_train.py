@@ -63,6 +63,23 @@ def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_p
     assert not [p for p in run.iterdir() if p.name.startswith(".tmp")]
 
 
+def test_one_step_selection_keeps_the_epoch_with_the_best_one_step_valid_loss(demos: Path, eef: Path,
+                                                                              tmp_path: Path) -> None:
+    runs = {sel: train(_cfg(demos, tmp_path / sel, horizon=3, eef=eef, epochs=8, select=sel), progress=False)
+            for sel in ("horizon", "one_step")}
+    for sel, run in runs.items():
+        summary = json.loads((run / "summary.json").read_text())
+        with open(run / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        column = "valid_loss_1step" if sel == "one_step" else "valid_loss"
+        scores = [float(r[column]) for r in rows]
+        assert summary["select"] == sel and summary["best_epoch"] == 1 + int(np.argmin(scores))
+        assert summary["valid_loss"] == pytest.approx(min(scores), rel=1e-6)
+        assert all(float(r["valid_loss_1step"]) != float(r["valid_loss"]) for r in rows)  # K = 3: two losses
+    with pytest.raises(PihError, match="select must be one of horizon, one_step"):
+        _cfg(demos, tmp_path / "bad", select="best")
+
+
 def test_saved_policy_reproduces_the_training_loss_from_raw_observations(demos: Path, eef: Path, tmp_path: Path) -> None:
     run = train(_cfg(demos, tmp_path / "run", horizon=2, eef=eef), progress=False)
     policy = Policy.load(run)

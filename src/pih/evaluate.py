@@ -222,14 +222,14 @@ class _CheckpointPolicy:
     """A loaded :class:`pih.policies.policy.Policy` acting on batches."""
 
     def __init__(self, policy: Any, keys: tuple[str, ...]) -> None:
-        self._policy = policy
+        self._act = policy.fast_actions()  # oneDNN's frozen encoder path, as the training features
         self.keys = keys
 
     def reset(self, episode: int, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
         pass
 
     def act(self, obs: Mapping[str, np.ndarray], episodes: Sequence[int]) -> np.ndarray:
-        return np.asarray(self._policy.select_actions(dict(obs)))
+        return np.asarray(self._act(dict(obs)))
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,10 @@ class TrainConfig:
     """Adam L2 weight decay."""
     patience: int = 15
     """Stop after this many epochs without a better valid loss."""
+    select: str = "horizon"
+    """Checkpoint selection: ``horizon`` keeps the epoch with the best valid loss under the run's own
+    K-step loss (eq. 2); ``one_step`` the best 1-step valid loss (eq. 1: how well the controller
+    fits the expert's executed action), the same for every K. Early stopping follows it too."""
     hidden: int = 256
     """Hidden width of the 2-layer head."""
     finetune: bool = False
@@ -107,6 +111,7 @@ class TrainConfig:
             (0 < self.lr_min_ratio <= 1, "lr_min_ratio must be in (0, 1]"),
             (self.weight_decay >= 0, "weight decay must be >= 0"), (self.patience >= 1, "patience must be >= 1"),
             (self.hidden >= 1, "hidden width must be >= 1"),
+            (self.select in SELECTIONS, f"select must be one of {', '.join(SELECTIONS)}"),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]
         for ok, message in checks:
@@ -119,6 +124,7 @@ class TrainConfig:
 
 
 _NOT_COMPARED_ON_RESUME = ("data", "out", "resume", "force")
+SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 
 
 # --------------------------------------------------------------------------- data
@@ -375,9 +381,9 @@ def _load_state(out: Path, model: torch.nn.Module, optimizer: torch.optim.Optimi
 
 
 def _write_metrics(out: Path, history: list[dict]) -> None:
-    lines = ["epoch,lr,train_loss,valid_loss,seconds"]
-    lines += [f"{h['epoch']},{h['lr']:.6g},{h['train_loss']:.9g},{h['valid_loss']:.9g},{h['seconds']:.3f}"
-              for h in history]
+    lines = ["epoch,lr,train_loss,valid_loss,valid_loss_1step,seconds"]
+    lines += [f"{h['epoch']},{h['lr']:.6g},{h['train_loss']:.9g},{h['valid_loss']:.9g},"
+              f"{h.get('valid_loss_1step', h['valid_loss']):.9g},{h['seconds']:.3f}" for h in history]
     with atomic_path(out / METRICS_FILE) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
 
@@ -444,7 +450,8 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress, feature_threads)
     model = _build_model(cfg, spec, encoder, data).to(device)
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                 fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x
     generator = torch.Generator().manual_seed(cfg.seed)
     return _Run(cfg, spec, model, optimizer, generator, data, eef_net.to(device) if eef_net is not None else None)
 
@@ -461,13 +468,16 @@ def _epoch(run: _Run, loop: LoopState, best: dict[str, torch.Tensor]) -> dict[st
     for group in run.optimizer.param_groups:
         group["lr"] = learning_rate(run.cfg, loop.epoch + 1)
     train_loss = train_epoch(run.model, run.optimizer, run.data.splits["train"], run.cfg, run.eef, run.generator)
-    valid_loss = evaluate(run.model, run.data.splits["valid"], run.cfg.horizon, run.eef)
+    valid = run.data.splits["valid"]
+    valid_loss = evaluate(run.model, valid, run.cfg.horizon, run.eef)
+    valid_1step = valid_loss if run.cfg.horizon == 1 else evaluate(run.model, valid, 1, None)
+    score = valid_1step if run.cfg.select == "one_step" else valid_loss
     loop.epoch += 1
     loop.history.append({"epoch": loop.epoch, "lr": run.optimizer.param_groups[0]["lr"],
-                         "train_loss": train_loss, "valid_loss": valid_loss,
+                         "train_loss": train_loss, "valid_loss": valid_loss, "valid_loss_1step": valid_1step,
                          "seconds": time.perf_counter() - start})
-    if valid_loss < loop.best_valid:
-        loop.best_valid, loop.best_epoch = valid_loss, loop.epoch
+    if score < loop.best_valid:
+        loop.best_valid, loop.best_epoch = score, loop.epoch
         best = {k: v.detach().clone() for k, v in run.model.state_dict().items()}
     return best
 
@@ -537,7 +547,7 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
         "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped_early": loop.epoch < cfg.epochs,
-        "valid_loss": loop.best_valid, **_test_losses(run, module),
+        "select": cfg.select, "valid_loss": loop.best_valid, **_test_losses(run, module),
         "samples": {k: len(v) for k, v in run.data.splits.items()},
         "train_seconds": sum(h["seconds"] for h in loop.history),
     }

@@ -16,7 +16,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                     "location and also randomised), and write table.md, table.csv, results.json and figures. "
                     "Finished work is cached by content: a rerun skips it, a changed setting reruns what depends on it.",
     )
-    p.add_argument("--preset", default="paper", help="smoke, quick or paper (default paper)")
+    p.add_argument("--preset", default="paper", help="smoke, quick, paper or thorough (default paper)")
     p.add_argument("--out", type=Path, default=Path("results"), help="study folder (default results/)")
     p.add_argument("--executor", default="local", help="local (process pool, default) or ray")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")

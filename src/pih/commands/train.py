@@ -14,10 +14,10 @@ if TYPE_CHECKING:
     from pih.train import TrainConfig
 
 DEFAULTS = {"horizon": 1, "seed": 0, "encoder_weights": "sim", "epochs": 100, "batch_size": 256, "lr": 1e-3,
-            "patience": 15}
+            "patience": 15, "select": "horizon"}
 """TrainConfig's defaults as quoted by ``--help`` (a test keeps them equal)."""
 
-_OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience")
+_OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience", "select")
 """Flags passed to TrainConfig only when given."""
 
 
@@ -44,6 +44,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, help=f"initial Adam learning rate (default: {DEFAULTS['lr']})")
     p.add_argument("--patience", type=int,
                    help=f"stop after this many epochs without a better valid loss (default: {DEFAULTS['patience']})")
+    p.add_argument("--select", choices=("horizon", "one_step"),
+                   help="checkpoint selection: best valid loss under the run's K-step loss (horizon) or under the "
+                        f"1-step loss (one_step) (default: {DEFAULTS['select']})")
     p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")

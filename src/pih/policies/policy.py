@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 import torch
@@ -76,6 +76,24 @@ class Policy:
         image, ft, ee = _to_tensors(obs, self.spec, self._image_shape())
         with torch.inference_mode():
             return self.module(image, ft, ee).numpy().astype(np.float32, copy=False)
+
+    def fast_actions(self) -> "Callable[[Mapping[str, np.ndarray]], np.ndarray]":
+        """:meth:`select_actions` with the image encoder on oneDNN's frozen inference path
+        (:func:`pih.policies.encoders.inference_encoder`, the path that computed the training
+        features; checked against eager on a probe batch, eager when unavailable). Equal to
+        :meth:`select_actions` to about 1e-6 relative, deterministic, about 1.3x faster on a
+        lockstep batch of 20 to 50 (what evaluation runs)."""
+        from pih.policies.encoders import inference_encoder
+
+        encoder = inference_encoder(self.module.encoder, self._image_shape())[0] if self.spec.image else None
+        net = self.module.net
+
+        def act(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+            image, ft, ee = _to_tensors(obs, self.spec, self._image_shape())
+            with torch.inference_mode():
+                feat = encoder(image) if encoder is not None else None
+                return net(feat, ft, ee).numpy().astype(np.float32, copy=False)
+        return act
 
     def _image_shape(self) -> tuple[int, int, int]:
         size = int(self.env_config.get("scene", {}).get("image_size", 60))

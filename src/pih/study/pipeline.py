@@ -175,19 +175,41 @@ def collect_evals(root: Path, graph: Graph) -> tuple[report.Evals, dict[str, dic
         if task.meta.get("protocol") == "trajectory":
             trajectories[int(task.meta["horizon"])] = record
         else:
-            evals.add(task.meta["network_id"], task.meta["protocol"], record)
+            evals.add(task.meta.get("row_id", task.meta["network_id"]), task.meta["protocol"], record,
+                      seed=task.meta.get("seed"))
     return evals, by_task, trajectories
+
+
+def test_losses(graph: Graph, markers: Mapping[str, dict]) -> dict[str, list[float]]:
+    """Row ID -> the 1-step test loss (mm^2) of each seed's trained network (from the markers)."""
+    out: dict[str, list[float]] = {}
+    for name, task in graph.tasks.items():
+        result = (markers.get(name) or {}).get("result") or {}
+        if task.kind == "train" and "test_loss_1step" in result:
+            out.setdefault(task.meta.get("row_id", task.meta["network_id"]), []).append(float(result["test_loss_1step"]))
+    return out
+
+
+def study_answers(evals: report.Evals, settings: StudySettings) -> list:
+    """The paper's questions (paired) and, with confounder rows, the confounder comparisons."""
+    from pih.study.presets import CONFOUNDER_CONTROLLERS
+    from pih.study.questions import answers, confounder_questions, paper_questions
+
+    variants = sorted({n.split("@", 1)[1] for n in evals.by_network if "@" in n})
+    qs = paper_questions() + (confounder_questions(variants, CONFOUNDER_CONTROLLERS) if variants else [])
+    return answers(evals.outcomes, qs)
 
 
 def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, timing: dict) -> list[report.Row]:
     """results.json, table.md, table.csv and the figures, from what the tasks wrote."""
     evals, by_task, trajectories = collect_evals(root, graph)
-    rows = report.build_rows(evals)
-    comps = report.comparisons(rows)
-    _write_tables(root, settings, rows, comps)
-    _write_figures(root, graph, rows, trajectories)
     store = Store(root)
     markers = {n: store.read_marker(n) or {} for n in graph.tasks}
+    rows = report.build_rows(evals, test_losses(graph, markers))
+    comps = report.comparisons(rows)
+    answered = study_answers(evals, settings)
+    _write_tables(root, settings, rows, comps, answered)
+    _write_figures(root, graph, rows, trajectories, evals)
     results = {
         "format": RESULTS_FORMAT, "format_version": RESULTS_VERSION, "settings": settings.to_dict(),
         "data": markers.get("collect", {}).get("result"),
@@ -197,6 +219,7 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
         "rows": [r.to_dict() for r in rows],
         "comparisons": [{"question": c.question, "group": c.group, "networks": list(c.ids), "ours": c.ours.to_dict(),
                          "paper_full_mean": c.paper_full} for c in comps],
+        "answers": [a.to_dict() for a in answered],
         "keys": p.keys,
         "provenance": _provenance(),
         "timing": {**timing, "tasks": {n: m.get("duration_s") for n, m in markers.items() if m},
@@ -225,17 +248,23 @@ def _networks(root: Path, graph: Graph, markers: Mapping[str, dict], by_task: Ma
 
 
 def _write_tables(root: Path, settings: StudySettings, rows: Sequence[report.Row],
-                  comps: Sequence[report.Comparison]) -> None:
+                  comps: Sequence[report.Comparison], answered: Sequence[Any] = ()) -> None:
     title = (f"Table 2 of the paper beside ours (preset {settings.preset}: {settings.demos} demos, "
              f"{settings.episodes} insertions x {settings.seeds} seed(s) per network, encoder {settings.encoder_weights})")
     with atomic_path(root / "table.md") as tmp:
-        tmp.write_text(report.table_markdown(rows, comps, title, report.default_notes(settings.episodes, settings.seeds)))
+        tmp.write_text(report.table_markdown(rows, comps, title, report.default_notes(settings.episodes, settings.seeds),
+                                             answered))
     with atomic_path(root / "table.csv") as tmp:
         tmp.write_text(report.table_csv(rows))
 
 
-def _write_figures(root: Path, graph: Graph, rows: Sequence[report.Row], trajectories: Mapping[int, dict]) -> None:
+def _write_figures(root: Path, graph: Graph, rows: Sequence[report.Row], trajectories: Mapping[int, dict],
+                   evals: report.Evals | None = None) -> None:
     figures = root / "figures"
+    if evals is not None and report.has_traces(evals):
+        report.figure_failure_traces(evals, figures / "failure_traces.png")
+        data = root / "data" / "demos.hdf5"
+        report.figure_ft_range(evals, data if data.is_file() else None, figures / "ft_range.png")
     if any(r.paper is not None for r in rows):
         report.figure_success(rows, figures / "success_by_controller.png")
     if trajectories:

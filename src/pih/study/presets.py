@@ -4,6 +4,10 @@
   the ``sim`` (pre-trained, frozen) encoder. The target is at most 30 minutes on 2 CPU cores.
 - ``quick``: the same pipeline in a few minutes (fewer demos, epochs and insertions); the ``sim``
   encoder is pre-trained once and cached, so only the first run pays for it.
+- ``thorough``: the study that decides: ``paper``'s data, encoder and training (its seed-0
+  networks are reused), 3 training seeds (0, 1, 2) x 50 insertions per network and protocol, every
+  network facing the same 50 initial conditions, and the confounder rows (other encoders, 1-step
+  checkpoint selection) for the goal-independent controllers. About an hour on 2 cores cold.
 - ``smoke``: seconds to a minute, for tests: a handful of demos, 1-2 epochs, 2 short insertions,
   a fixed ``random`` encoder (no pre-training). Its numbers mean nothing; its files are complete.
 
@@ -44,13 +48,20 @@ class StudySettings:
     """Evaluation seed shared by every network: all face the same initial conditions."""
     eval_batch: int = 10
     """Envs stepped in lockstep per evaluation chunk; results depend on it, so a row is re-checked
-    with ``pih eval --episodes N --seed eval_seed --batch eval_batch`` (and ``--max-steps``)."""
+    with ``pih eval --episodes N --seed eval_seed --batch eval_batch --trace failures`` (and ``--max-steps``)."""
     max_steps: int | None = None
     """Episode step limit at evaluation (None: the env's 150 steps)."""
     trajectory_offset: tuple[float, float] = (0.015, 0.015)
     """Initial tip offset from the hole of the trajectory figure's episodes, m (top right)."""
     reference: bool = True
     """Also evaluate the scripted expert (privileged hole position) as a reference row."""
+    trace: str = "failures"
+    """Per-step traces kept in the evaluation records (:data:`pih.evaluate.TRACE_MODES`): every
+    failure and the first few successes by default, for the failure classes of the report."""
+    confounders: bool = False
+    """Add the confounder rows beyond the paper (:func:`pih.study.tasks.confounder_networks`)."""
+    confounder_encoders: tuple[str, ...] = ("random",)
+    """Encoders of the confounder rows, beside the study's own."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -69,8 +80,12 @@ class StudySettings:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["trajectory_offset"] = list(self.trajectory_offset)
+        d["confounder_encoders"] = list(self.confounder_encoders)
         return d
 
+
+CONFOUNDER_CONTROLLERS: tuple[str, ...] = ("resnet", "resnet+ft", "resnet+ft-feat")
+"""The goal-independent controllers whose confounder rows ``thorough`` adds (x.1, x.4, x.7)."""
 
 EVAL_BATCH = 20
 """Lockstep envs per evaluation chunk in the quick and paper studies: a whole 20-insertion
@@ -89,6 +104,10 @@ PRESETS: dict[str, StudySettings] = {
     "paper": StudySettings(
         preset="paper", demos=1000, encoder_weights="sim", epochs=100, patience=20, eef_epochs=100, episodes=20,
         eval_batch=EVAL_BATCH,
+    ),
+    "thorough": StudySettings(
+        preset="thorough", demos=1000, encoder_weights="sim", epochs=100, patience=20, eef_epochs=100, episodes=50,
+        seeds=3, eval_batch=25, confounders=True,
     ),
 }
 """The named presets; ``pih reproduce --preset NAME``."""

@@ -10,44 +10,36 @@ goal-independent controllers). ``fixed``: the hole at the training location (the
 protocol for the ee-based ones, which cannot know where a moved hole is); those rows also carry
 their ``random`` result, beyond the paper, so the loss of goal independence is measured.
 
-Classes. The paper counts full / partial / touch; our ``force_abort`` (the protective stop)
-and ``no_contact`` (never reached the platform) are failures the paper folds into "touch".
+Classes. The comparison with the paper uses the paper's grades (:func:`pih.envs.outcomes.paper_grade`):
+full; partial for a peg that entered the hole and stopped short, whether it stuck or tripped the
+protective stop; touch for one that touched the platform without entering. The protective stop
+is its own column; our five outcomes stay in theirs, and the failure classes read from the traces
+(:mod:`pih.study.failures`) say why each failure happened.
+
+Paired effects, intervals and verdicts on the paper's questions: :mod:`pih.study.questions`.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from pih.envs.outcomes import OUTCOMES
-from pih.io import atomic_path
-from pih.study.paper_table import CONTROLLER_ORDER, EEF_NOTE, HORIZONS, TABLE2, PaperRow
+import numpy as np
 
-Z95 = 1.959963984540054
-"""Standard normal quantile of 0.975."""
+from pih.envs.outcomes import OUTCOMES, PAPER_GRADES
+from pih.io import atomic_path
+from pih.study.failures import FAILURE_MODES, count_modes
+from pih.study.paper_table import CONTROLLER_ORDER, EEF_NOTE, HORIZONS, TABLE2, PaperRow
+from pih.study.questions import Answer
+from pih.study.stats import Z95, seed_mean_std, wilson_interval
 
 PAPER_COLOURS = {1: "tab:blue", 2: "tab:green", 3: "m"}
 """The trajectory figure's colours: blue, green, magenta for K = 1, 2, 3, as in the paper."""
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval ``(low, high)`` of a binomial proportion, as fractions in [0, 1].
-
-    ``n = 0`` gives ``(0, 1)`` (nothing is known).
-    """
-    if n <= 0:
-        return 0.0, 1.0
-    if not 0 <= successes <= n:
-        raise ValueError(f"successes must be in [0, n], got {successes} of {n}")
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 # ---------------------------------------------------------------------------------------- rows
@@ -59,12 +51,30 @@ class Pooled:
     n: int
     per_seed_full: tuple[float, ...] = ()
     """Full-insertion percentage of each record."""
+    paper_counts: Mapping[str, int] = field(default_factory=dict)
+    """Counts of the paper's grades (:data:`pih.envs.outcomes.PAPER_GRADES`)."""
+    stops: int = 0
+    """Episodes the protective stop ended."""
+    modes: Mapping[str, int] = field(default_factory=dict)
+    """Failure classes read from the traces (:mod:`pih.study.failures`)."""
 
     @classmethod
     def of(cls, records: Sequence[Mapping[str, Any]]) -> "Pooled":
-        counts = {o: sum(int(r["summary"]["counts"][o]) for r in records) for o in OUTCOMES}
-        per_seed = tuple(float(r["summary"]["percent"]["full"]) for r in records)
-        return cls(counts, sum(int(r["summary"]["n"]) for r in records), per_seed)
+        """Counts are recomputed from the episodes themselves, never read from the summaries."""
+        episodes = [e for r in records for e in r["episodes"]]
+        counts = {o: sum(1 for e in episodes if e["outcome"] == o) for o in OUTCOMES}
+        paper = {g: sum(1 for e in episodes if e.get("paper_outcome") == g) for g in PAPER_GRADES}
+        stops = sum(1 for e in episodes if e.get("protective_stop"))
+        per_seed = tuple(100.0 * sum(e["outcome"] == "full" for e in r["episodes"]) / max(1, len(r["episodes"]))
+                         for r in records)
+        modes = count_modes(episodes) if any("trace" in e for e in episodes) else {}
+        return cls(counts, len(episodes), per_seed, paper, stops, modes)
+
+    def paper_percent(self, grade: str) -> float:
+        return 100.0 * self.paper_counts.get(grade, 0) / self.n if self.n else 0.0
+
+    def stop_percent(self) -> float:
+        return 100.0 * self.stops / self.n if self.n else 0.0
 
     def percent(self, outcome: str) -> float:
         return 100.0 * self.counts[outcome] / self.n if self.n else 0.0
@@ -82,9 +92,14 @@ class Pooled:
 
     def to_dict(self) -> dict:
         lo, hi = self.full_ci()
+        mean, _ = seed_mean_std(list(self.per_seed_full))
         return {"n": self.n, "counts": dict(self.counts), "percent": {o: self.percent(o) for o in OUTCOMES},
                 "full_ci95": [lo, hi], "seeds": len(self.per_seed_full), "full_per_seed": list(self.per_seed_full),
-                "full_seed_std": self.seed_std()}
+                "full_seed_mean": mean, "full_seed_std": self.seed_std(),
+                "paper_grades": {"counts": dict(self.paper_counts),
+                                 "percent": {g: self.paper_percent(g) for g in PAPER_GRADES}},
+                "protective_stop": {"count": self.stops, "percent": self.stop_percent()},
+                "failure_modes": dict(self.modes)}
 
 
 @dataclass(frozen=True)
@@ -102,6 +117,8 @@ class Row:
     """The randomised-hole result of an ee-based network (beyond the paper)."""
     paper: PaperRow | None = None
     note: str = ""
+    test_loss_1step: tuple[float, ...] = ()
+    """Each seed's 1-step test-split loss (mm^2) of the trained network (comparable across K)."""
 
     def to_dict(self) -> dict:
         return {
@@ -110,7 +127,7 @@ class Row:
             "ours": self.ours.to_dict(), "random_hole": None if self.random is None else self.random.to_dict(),
             "paper": None if self.paper is None else {"full": self.paper.full, "partial": self.paper.partial,
                                                       "touch": self.paper.touch},
-            "note": self.note,
+            "note": self.note, "test_loss_1step": list(self.test_loss_1step),
         }
 
 
@@ -119,16 +136,42 @@ class Evals:
     """Evaluation records of the study by network ID and protocol (one record per seed)."""
 
     by_network: dict[str, dict[str, list[dict]]] = field(default_factory=dict)
+    seeds: dict[tuple[str, str], list[int]] = field(default_factory=dict)
+    """Training seed of each record, in the order of ``by_network``."""
 
-    def add(self, network: str, protocol: str, record: dict) -> None:
-        self.by_network.setdefault(network, {}).setdefault(protocol, []).append(record)
+    def add(self, network: str, protocol: str, record: dict, seed: int | None = None) -> None:
+        records = self.by_network.setdefault(network, {}).setdefault(protocol, [])
+        seeds = self.seeds.setdefault((network, protocol), [])
+        records.append(record)
+        seeds.append(len(records) - 1 if seed is None else int(seed))
 
     def get(self, network: str, protocol: str) -> list[dict]:
         return self.by_network.get(network, {}).get(protocol, [])
 
+    def outcomes(self, network: str, protocol: str) -> dict[int, np.ndarray]:
+        """``{training seed: (N,) 0/1 full insertion by episode index}`` (the pairing unit of
+        :mod:`pih.study.questions`)."""
+        out = {}
+        for seed, record in zip(self.seeds.get((network, protocol), []), self.get(network, protocol)):
+            episodes = sorted(record["episodes"], key=lambda e: e["episode"])
+            out[seed] = np.array([e["outcome"] == "full" for e in episodes], dtype=float)
+        return out
 
-def build_rows(evals: Evals) -> list[Row]:
-    """Rows for every network of Table 2 present in ``evals``, then EEf and the expert reference."""
+
+VARIANT_LABELS = {"enc-random": "encoder: random init", "enc-ssl": "encoder: self-supervised",
+                  "enc-sim": "encoder: sim pretext", "enc-imagenet": "encoder: ImageNet",
+                  "select-1step": "checkpoint by 1-step valid loss"}
+
+
+def build_rows(evals: Evals, test_losses: Mapping[str, Sequence[float]] | None = None) -> list[Row]:
+    """Rows for every network of Table 2 present in ``evals``, the confounder rows, then EEf and
+    the expert reference; ``test_losses``: row ID -> each seed's 1-step test loss (mm^2)."""
+    rows = _rows(evals)
+    losses = test_losses or {}
+    return [dataclasses.replace(r, test_loss_1step=tuple(losses.get(r.network_id, ()))) for r in rows]
+
+
+def _rows(evals: Evals) -> list[Row]:
     rows = []
     for paper in TABLE2:
         protocol = "random" if paper.goal_independent else "fixed"
@@ -138,6 +181,14 @@ def build_rows(evals: Evals) -> list[Row]:
         extra = None if paper.goal_independent else _pooled_or_none(evals.get(paper.network_id, "random"))
         rows.append(Row(paper.network_id, paper.description, paper.controller, paper.horizon, paper.goal_independent,
                         protocol, Pooled.of(records), extra, paper))
+    for row_id in sorted(n for n in evals.by_network if "@" in n):
+        base, variant = row_id.split("@", 1)
+        paper = next(p for p in TABLE2 if p.network_id == base)
+        records = evals.get(row_id, "random")
+        if records:
+            rows.append(Row(row_id, f"{paper.description} [{VARIANT_LABELS.get(variant, variant)}]", paper.controller,
+                            paper.horizon, paper.goal_independent, "random", Pooled.of(records),
+                            note="confounder row, beyond the paper"))
     if evals.get("eef", "fixed"):
         rows.append(Row("eef", "EEf (ee only; the multi-step loss's rollout model)", "eef", 1, False, "fixed",
                         Pooled.of(evals.get("eef", "fixed")), note=f"paper: {EEF_NOTE}"))
@@ -199,15 +250,19 @@ def comparisons(rows: Sequence[Row]) -> list[Comparison]:
 
 def _pool(parts: Sequence[Pooled]) -> Pooled:
     counts = {o: sum(p.counts[o] for p in parts) for o in OUTCOMES}
-    return Pooled(counts, sum(p.n for p in parts))
+    paper = {g: sum(p.paper_counts.get(g, 0) for p in parts) for g in PAPER_GRADES}
+    return Pooled(counts, sum(p.n for p in parts), paper_counts=paper, stops=sum(p.stops for p in parts))
 
 
 # ---------------------------------------------------------------------------------------- tables
 CSV_COLUMNS = (
     "network_id", "description", "controller", "horizon", "goal_independent", "protocol", "seeds", "episodes",
-    "full_pct", "full_ci95_low", "full_ci95_high", "full_seed_std", "partial_pct", "touch_pct", "force_abort_pct",
-    "no_contact_pct", "paper_full_pct", "paper_partial_pct", "paper_touch_pct",
+    "full_pct", "full_ci95_low", "full_ci95_high", "full_seed_mean", "full_seed_std", "full_per_seed",
+    "paper_grade_partial_pct", "paper_grade_touch_pct", "paper_grade_no_contact_pct", "protective_stop_pct",
+    "partial_pct", "touch_pct", "force_abort_pct", "no_contact_pct",
+    *(f"mode_{m}" for m in FAILURE_MODES), "paper_full_pct", "paper_partial_pct", "paper_touch_pct",
     "random_hole_full_pct", "random_hole_full_ci95_low", "random_hole_full_ci95_high", "random_hole_episodes",
+    "test_loss_1step_mean",
 )
 
 
@@ -217,15 +272,21 @@ def _fmt(x: float | None, digits: int = 1) -> str:
 
 def csv_row(row: Row) -> dict[str, str]:
     """``row`` as strings keyed by :data:`CSV_COLUMNS`."""
-    lo, hi = row.ours.full_ci()
+    p = row.ours
+    lo, hi = p.full_ci()
+    mean, std = seed_mean_std(list(p.per_seed_full))
     d = {
         "network_id": row.network_id, "description": row.description, "controller": row.controller,
         "horizon": "" if row.horizon is None else str(row.horizon),
         "goal_independent": "" if row.goal_independent is None else ("yes" if row.goal_independent else "no"),
-        "protocol": row.protocol, "seeds": str(len(row.ours.per_seed_full)), "episodes": str(row.ours.n),
-        "full_pct": _fmt(row.ours.percent("full")), "full_ci95_low": _fmt(lo), "full_ci95_high": _fmt(hi),
-        "full_seed_std": _fmt(row.ours.seed_std()),
-        **{f"{o}_pct": _fmt(row.ours.percent(o)) for o in OUTCOMES if o != "full"},
+        "protocol": row.protocol, "seeds": str(len(p.per_seed_full)), "episodes": str(p.n),
+        "full_pct": _fmt(p.percent("full")), "full_ci95_low": _fmt(lo), "full_ci95_high": _fmt(hi),
+        "full_seed_mean": _fmt(mean), "full_seed_std": _fmt(std),
+        "full_per_seed": " ".join(_fmt(x) for x in p.per_seed_full),
+        **{f"paper_grade_{g}_pct": _fmt(p.paper_percent(g)) for g in PAPER_GRADES if g != "full"},
+        "protective_stop_pct": _fmt(p.stop_percent()),
+        **{f"{o}_pct": _fmt(p.percent(o)) for o in OUTCOMES if o != "full"},
+        **{f"mode_{m}": str(p.modes[m]) if p.modes else "" for m in FAILURE_MODES},
         "paper_full_pct": "" if row.paper is None else str(row.paper.full),
         "paper_partial_pct": "" if row.paper is None else str(row.paper.partial),
         "paper_touch_pct": "" if row.paper is None else str(row.paper.touch),
@@ -234,6 +295,8 @@ def csv_row(row: Row) -> dict[str, str]:
     rlo, rhi = rnd.full_ci() if rnd else (None, None)
     d.update({"random_hole_full_pct": _fmt(rnd.percent("full")) if rnd else "", "random_hole_full_ci95_low": _fmt(rlo),
               "random_hole_full_ci95_high": _fmt(rhi), "random_hole_episodes": str(rnd.n) if rnd else ""})
+    d["test_loss_1step_mean"] = (_fmt(sum(row.test_loss_1step) / len(row.test_loss_1step), 4)
+                                 if row.test_loss_1step else "")
     return d
 
 
@@ -249,33 +312,75 @@ def table_csv(rows: Sequence[Row]) -> str:
 
 def _full_cell(p: Pooled) -> str:
     lo, hi = p.full_ci()
-    std = p.seed_std()
-    spread = f" ±{std:.0f}" if std is not None else ""
-    return f"**{p.percent('full'):.0f}**{spread} [{lo:.0f}, {hi:.0f}]"
+    return f"**{p.percent('full'):.0f}** [{lo:.0f}, {hi:.0f}]"
+
+
+def _seeds_cell(p: Pooled) -> str:
+    """Each seed's full %, then mean ± sample std across seeds (blank for one seed)."""
+    if len(p.per_seed_full) < 2:
+        return ""
+    mean, std = seed_mean_std(list(p.per_seed_full))
+    return f"{' / '.join(f'{x:.0f}' for x in p.per_seed_full)} ({mean:.0f} ± {std:.0f})"
+
+
+MODE_ABBREVIATIONS = {"landing_impact": "landing", "jammed": "jammed", "partial": "stuck", "drifted": "drifted",
+                      "pushed_misaligned": "pushed", "stalled": "stalled"}
+
+
+def _modes_cell(p: Pooled) -> str:
+    if not p.modes:
+        return ""
+    parts = [f"{MODE_ABBREVIATIONS[m]} {p.modes[m]}" for m in FAILURE_MODES if p.modes.get(m)]
+    if p.modes.get("untraced"):
+        parts.append(f"untraced {p.modes['untraced']}")
+    return ", ".join(parts)
 
 
 def _md_row(row: Row) -> str:
+    p = row.ours
     paper = (f"{row.paper.full} / {row.paper.partial} / {row.paper.touch}" if row.paper else row.note or "")
     gi = "" if row.goal_independent is None else ("**yes**" if row.goal_independent else "no")
     rnd = _full_cell(row.random) if row.random else ("= protocol" if row.goal_independent else "")
-    cells = [row.network_id, row.description, gi, row.protocol, str(row.ours.n), _full_cell(row.ours),
-             *(f"{row.ours.percent(o):.0f}" for o in OUTCOMES if o != "full"), paper, rnd]
+    grades = f"{p.paper_percent('partial'):.0f} / {p.paper_percent('touch') + p.paper_percent('no_contact'):.0f}"
+    ours = " / ".join(f"{p.percent(o):.0f}" for o in OUTCOMES if o != "full")
+    loss = f"{sum(row.test_loss_1step) / len(row.test_loss_1step):.3g}" if row.test_loss_1step else ""
+    cells = [row.network_id, row.description, gi, row.protocol, str(p.n), _full_cell(p), _seeds_cell(p), grades,
+             f"{p.stop_percent():.0f}", paper, ours, _modes_cell(p), rnd, loss]
     return "| " + " | ".join(cells) + " |"
 
 
 MD_HEADER = (
-    "| ID | Model | Goal indep. | Hole | n | Full % [95% CI] | Partial % | Touch % | Force abort % | No contact % "
-    "| Paper full / partial / touch % | Full %, hole random |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| ID | Model | Goal indep. | Hole | n | Full % [95% CI] | Full % per seed (mean ± sd) "
+    "| Partial / touch % (paper's grades) | Stop % | Paper full / partial / touch % "
+    "| Ours: partial / touch / force abort / no contact % | Failure modes (from traces) | Full %, hole random "
+    "| Test 1-step loss (mm²) |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
-def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str, notes: Sequence[str]) -> str:
-    """The table, the comparisons and the notes as a markdown document."""
+def answers_markdown(answers: Sequence[Answer]) -> list[str]:
+    """The paired comparisons as markdown lines (a table)."""
+    if not answers:
+        return []
+    lines = ["", "## The paper's questions, paired (difference in full-insertion points, a - b)", "",
+             "| Question | Comparison (a vs b) | Claim | Scope | n pairs | a % | b % | Effect [95% CI] "
+             "| a only / b only | McNemar p | Verdict |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a in answers:
+        e = a.effect
+        lines.append(f"| {a.question.question} | {a.question.label} | {a.question.claim} | {a.question.scope} "
+                     f"| {e.n} | {e.a_full:.0f} | {e.b_full:.0f} | **{e.effect:+.1f}** [{e.low:+.1f}, {e.high:+.1f}] "
+                     f"| {e.a_only} / {e.b_only} | {e.p_exact:.2g} | **{a.verdict}** |")
+    return lines
+
+
+def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str, notes: Sequence[str],
+                   answers: Sequence[Answer] = ()) -> str:
+    """The table, the paired answers, the pooled comparisons and the notes as a markdown document."""
     lines = [f"# {title}", "", MD_HEADER]
     lines += [_md_row(r) for r in rows]
+    lines += answers_markdown(answers)
     if comps:
-        lines += ["", "## The paper's questions, pooled (full insertion %, 95% Wilson CI)", "",
+        lines += ["", "## The paper's questions, pooled rates (full insertion %, 95% Wilson CI)", "",
                   "| Question | Group | Networks | n | Ours | Paper (mean of rows) |", "|---|---|---|---|---|---|"]
         for c in comps:
             paper = "" if c.paper_full is None else f"{c.paper_full:.0f}"
@@ -287,13 +392,21 @@ def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str,
 def default_notes(episodes: int, seeds: int) -> list[str]:
     return [
         f"Each row pools {seeds} training seed(s) x {episodes} insertions; brackets: Wilson 95% interval"
-        + ("; ± the standard deviation of the per-seed rates." if seeds > 1 else "."),
+        + ("; per seed: each training seed's full %, then their mean ± sample standard deviation." if seeds > 1 else "."),
         "Hole: the paper's protocol for the row: `random` over the workspace for goal-independent controllers, "
         "`fixed` at the training location for ee-based ones. The last column re-tests ee-based controllers with "
         "the hole randomised (beyond the paper).",
-        "The paper counts only full / partial / touch; our force abort (protective stop) and no contact are "
-        "failures it would count as touch.",
-        "Every network faces the same initial conditions (one evaluation seed), so rows are paired comparisons.",
+        "The paper's grades count where the peg got: partial = entered the hole (deeper than 1 mm) and stopped "
+        "short of 12 mm, whether it stuck or tripped the protective stop; touch = touched the platform without "
+        "entering (no contact, never touching, is added to it: the paper had none). Stop % = episodes ended by "
+        "the protective stop (50 N), whatever their grade. Our own five outcomes are in their own column.",
+        "Failure modes: read from each failed episode's trace (pih.study.failures): landing impact, jammed against "
+        "the wall inside the hole, stuck inside (partial), drifted away in contact, pushed while misaligned on the "
+        "surface, stalled.",
+        "Every network faces the same initial conditions relative to the hole, in every protocol (one evaluation "
+        "seed; the start and the hole come from separate streams), so rows are paired comparisons: the paired "
+        "table gives the effects with a two-stage cluster bootstrap interval over (training seed, initial "
+        "condition) and McNemar's exact test; verdict: supported / contradicted when the interval excludes 0.",
     ]
 
 
@@ -307,8 +420,9 @@ def _figure(width: float, height: float):
     return fig
 
 
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig: Any, path: Path, tight: bool = True) -> Path:
+    if tight:
+        fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     return path
@@ -405,4 +519,94 @@ def figure_loss_curves(runs: Mapping[str, tuple[str, int, Path]], path: Path) ->
         ax.set(yscale="log", xlabel="epoch", ylabel="valid loss (mm^2)", title=f"K = {k}")
         if ax.lines:
             ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------- failure figures
+FT_FED: tuple[int, ...] = (2, 4, 5, 7)
+"""Sub-IDs of the controllers that read F/T (x.2, x.4, x.5, x.7)."""
+
+
+def has_traces(evals: Evals) -> bool:
+    """Whether any record of the study kept a trace."""
+    return any("trace" in e for nets in evals.by_network.values() for recs in nets.values()
+               for r in recs for e in r["episodes"])
+
+
+def _traced(evals: Evals, network: str, protocol: str, failed: bool) -> list[dict]:
+    return [e for r in evals.get(network, protocol) for e in r["episodes"]
+            if "trace" in e and (e["outcome"] != "full") == failed]
+
+
+def figure_failure_traces(evals: Evals, path: Path, per_panel: int = 12) -> Path:
+    """Contact force (N, top of each pair) and lateral error to the hole axis (mm, bottom) against
+    step for the failed episodes of every F/T-fed row under its protocol (up to ``per_panel``
+    each, thin red), the expert's traced episodes beside them (black)."""
+    expert = _traced(evals, "expert", "random", failed=False)[:per_panel]
+    fig = _figure(16, 9)
+    grid = fig.add_gridspec(2 * len(HORIZONS), len(FT_FED), hspace=0.5)
+    for j, sub in enumerate(FT_FED):
+        for i, k in enumerate(HORIZONS):
+            nid = f"{k}.{sub}"
+            paper = next(p for p in TABLE2 if p.network_id == nid)
+            failed = _traced(evals, nid, "random" if paper.goal_independent else "fixed", failed=True)
+            force, lateral = fig.add_subplot(grid[2 * i, j]), fig.add_subplot(grid[2 * i + 1, j])
+            for e in expert:
+                force.plot(e["trace"]["contact_force"], color="black", lw=0.8)
+                lateral.plot(e["trace"]["lateral_error"], color="black", lw=0.8)
+            for e in failed[:per_panel]:
+                force.plot(e["trace"]["contact_force"], color="tab:red", lw=0.6, alpha=0.6)
+                lateral.plot(e["trace"]["lateral_error"], color="tab:red", lw=0.6, alpha=0.6)
+            force.set_title(f"{nid} {paper.controller}: {len(failed)} failures traced", fontsize=8)
+            force.set_ylabel("force N", fontsize=7)
+            lateral.set(yscale="symlog", ylim=(0, 40))
+            lateral.axhline(0.35, color="grey", ls=":", lw=0.8)
+            lateral.set_ylabel("lateral mm", fontsize=7)
+            for ax in (force, lateral):
+                ax.tick_params(labelsize=6)
+    fig.suptitle("F/T-fed controllers' failures (red) beside the expert (black); dotted: half the clearance", fontsize=9)
+    fig.subplots_adjust(left=0.05, right=0.98, top=0.93, bottom=0.04, wspace=0.3)
+    return _save(fig, path, tight=False)
+
+
+def _closed_loop_ft(evals: Evals) -> np.ndarray:
+    """Every F/T reading (M, 6) in the traces of the F/T-fed rows."""
+    parts = []
+    for network, protocols in evals.by_network.items():
+        base = network.split("@")[0]
+        if "." not in base or int(base.split(".")[1]) not in FT_FED:
+            continue
+        for records in protocols.values():
+            parts += [np.asarray(e["trace"]["ft"], dtype=float) for r in records for e in r["episodes"] if "trace" in e]
+    return np.concatenate(parts) if parts else np.zeros((0, 6))
+
+
+def _train_ft(data: Path | None) -> np.ndarray | None:
+    if data is None:
+        return None
+    from pih.data.hdf5 import load_split
+
+    return np.asarray(load_split(data, "train", ("ft",)).arrays["ft"], dtype=float)
+
+
+def figure_ft_range(evals: Evals, data: Path | None, path: Path) -> Path:
+    """Histograms of fx, fy, fz (N) that the F/T-fed controllers met in closed loop (traced
+    episodes), beside the training split's, with the training range shaded."""
+    seen, train = _closed_loop_ft(evals), _train_ft(data)
+    fig = _figure(12, 3.6)
+    for axis, name in enumerate(("fx", "fy", "fz")):
+        ax = fig.add_subplot(1, 3, axis + 1)
+        values = [v for v in (seen[:, axis] if len(seen) else None, None if train is None else train[:, axis])
+                  if v is not None]
+        if not values:
+            continue
+        lo, hi = min(v.min() for v in values), max(v.max() for v in values)
+        bins = np.linspace(lo, hi + 1e-9, 60)
+        if train is not None:
+            ax.axvspan(train[:, axis].min(), train[:, axis].max(), color="tab:green", alpha=0.15, label="train range")
+            ax.hist(train[:, axis], bins=bins, density=True, color="tab:green", alpha=0.6, label="train split")
+        if len(seen):
+            ax.hist(seen[:, axis], bins=bins, density=True, histtype="step", color="tab:red", label="closed loop")
+        ax.set(yscale="log", xlabel=f"{name} (N)", title=f"{name}: closed loop vs demonstrations")
+        ax.legend(fontsize=7)
     return _save(fig, path)

@@ -37,9 +37,9 @@ from pih.errors import PihError
 from pih.io import locked, read_json, write_json
 from pih.provenance import git_commit
 from pih.study.paper_table import CONTROLLER_ORDER, HORIZONS, network_id, paper_row
-from pih.study.presets import StudySettings
+from pih.study.presets import CONFOUNDER_CONTROLLERS, StudySettings
 
-TASK_VERSION = 1
+TASK_VERSION = 2
 """Bump when a task kind's computation changes in a way its params do not show."""
 EPISODES_PER_COLLECT_WORKER = 25
 """A collection spawns a worker per this many episodes (at most one per core): a spawned worker
@@ -67,17 +67,37 @@ class Task:
 
 @dataclass(frozen=True)
 class Network:
-    """A trained controller of the study: paper ID (``2.4``, or ``eef``), controller, horizon, seed."""
+    """A trained controller of the study: paper ID (``2.4``, or ``eef``), controller, horizon, seed,
+    and for the confounder rows beyond the paper an ``encoder`` other than the study's or a
+    checkpoint ``select`` other than ``horizon`` (see :mod:`pih.study.presets`)."""
 
     network_id: str
     controller: str
     horizon: int
     seed: int
+    encoder: str | None = None
+    """Frozen encoder weights of a confounder row (None: the study's ``encoder_weights``)."""
+    select: str = "horizon"
+    """Checkpoint selection (:data:`pih.train.SELECTIONS`)."""
+
+    @property
+    def variant(self) -> str:
+        """``''`` for the paper's networks, ``enc-<weights>`` or ``select-1step`` for confounder rows."""
+        if self.encoder is not None:
+            return f"enc-{self.encoder}"
+        return "select-1step" if self.select == "one_step" else ""
+
+    @property
+    def row_id(self) -> str:
+        """The report's row ID: the paper ID, with ``@<variant>`` for a confounder row."""
+        return f"{self.network_id}@{self.variant}" if self.variant else self.network_id
 
     @property
     def run_name(self) -> str:
-        """Folder under ``runs/``: ``2.4_resnet+ft`` (``_seed1`` ... for further seeds), ``eef``."""
+        """Folder under ``runs/``: ``2.4_resnet+ft`` (``_seed1`` ... for further seeds, ``_enc-random``
+        ... for confounder rows), ``eef``."""
         base = "eef" if self.controller == "eef" else f"{self.network_id}_{self.controller}"
+        base = f"{base}_{self.variant}" if self.variant else base
         return base if self.seed == 0 else f"{base}_seed{self.seed}"
 
     @property
@@ -135,20 +155,43 @@ def networks(settings: StudySettings, selection: Sequence[str] | None = None) ->
     return out
 
 
+def confounder_networks(settings: StudySettings, selection: Sequence[str] | None = None) -> list[Network]:
+    """Rows beyond the paper that measure the study's confounders (empty unless
+    ``settings.confounders``): each goal-independent controller of ``CONFOUNDER_CONTROLLERS`` at
+    every K and seed with each encoder of ``confounder_encoders``, and at K > 1 with checkpoints
+    selected by the 1-step valid loss."""
+    if not settings.confounders:
+        return []
+    out = []
+    for seed in range(settings.seeds):
+        for k in HORIZONS:
+            for controller in CONFOUNDER_CONTROLLERS:
+                nid = network_id(controller, k)
+                if selection is not None and nid not in selection:
+                    continue
+                out += [Network(nid, controller, k, seed, encoder=e) for e in settings.confounder_encoders]
+                if k > 1:
+                    out.append(Network(nid, controller, k, seed, select="one_step"))
+    return out
+
+
 def _train_params(s: StudySettings, net: Network) -> dict:
     image = net.controller != "eef"
-    return {"controller": net.controller, "horizon": net.horizon, "seed": net.seed,
-            "encoder_weights": s.encoder_weights if image else None,
-            "epochs": s.eef_epochs if not image else s.epochs, "patience": s.patience,
-            "batch_size": s.batch_size, "lr": s.lr, "hidden": s.hidden}
+    params = {"controller": net.controller, "horizon": net.horizon, "seed": net.seed,
+              "encoder_weights": (net.encoder or s.encoder_weights) if image else None,
+              "epochs": s.eef_epochs if not image else s.epochs, "patience": s.patience,
+              "batch_size": s.batch_size, "lr": s.lr, "hidden": s.hidden}
+    if net.select != "horizon":  # only then: the paper's networks keep their keys
+        params["select"] = net.select
+    return params
 
 
 def eval_params(s: StudySettings, hole: Any, episodes: int | None = None, peg_offset: Any = None,
-                batch: int | None = None) -> dict:
+                batch: int | None = None, trace: str | None = None) -> dict:
     """The :class:`pih.evaluate.EvalSettings` of a study evaluation, as a dict."""
     return {"episodes": episodes or s.episodes, "hole": hole, "seed": s.eval_seed,
             "batch": batch or s.eval_batch, "max_steps": s.max_steps,
-            "peg_offset": None if peg_offset is None else list(peg_offset)}
+            "peg_offset": None if peg_offset is None else list(peg_offset), "trace": trace or s.trace}
 
 
 def build_graph(s: StudySettings, selection: Sequence[str] | None = None) -> Graph:
@@ -156,40 +199,53 @@ def build_graph(s: StudySettings, selection: Sequence[str] | None = None) -> Gra
     g = Graph()
     g.add(Task("collect", "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed"},
                output="data/demos.hdf5", exclusive=True))
-    enc_deps = _encoder_tasks(g, s)
+    enc_deps = {s.encoder_weights: _encoder_tasks(g, s, s.encoder_weights)}
     nets = networks(s, selection)
-    for seed in sorted({n.seed for n in nets}):
+    extra = confounder_networks(s, selection)
+    for seed in sorted({n.seed for n in nets + extra}):
         eef = Network("eef", "eef", 1, seed)
         _train_task(g, s, eef, ())
         _eval_task(g, s, eef, "fixed")
-    for net in nets:
+    for net in nets + extra:
+        encoder = net.encoder or s.encoder_weights
+        if encoder not in enc_deps:
+            enc_deps[encoder] = _encoder_tasks(g, s, encoder)
         eef_dep = (f"train/{Network('eef', 'eef', 1, net.seed).run_name}",) if net.horizon > 1 else ()
-        _train_task(g, s, net, enc_deps + eef_dep)
+        _train_task(g, s, net, enc_deps[encoder] + eef_dep)
         if not net.goal_independent:
             _eval_task(g, s, net, "fixed")
         _eval_task(g, s, net, "random")
-        if net.controller == "resnet" and net.seed == 0:
+        if net.controller == "resnet" and net.seed == 0 and not net.variant:
             _eval_task(g, s, net, "trajectory")
     if s.reference:
-        g.add(Task("eval/expert/random", "eval", {**eval_params(s, "random"), "policy": "expert"},
+        g.add(Task("eval/expert/random", "eval", {**eval_params(s, "random", trace="all"), "policy": "expert"},
                    output="evals/expert.random.json",
-                   meta={"network_id": "expert", "controller": "expert", "horizon": None, "seed": 0,
-                         "run": None, "protocol": "random"}))
+                   meta={"network_id": "expert", "row_id": "expert", "variant": "", "controller": "expert",
+                         "horizon": None, "seed": 0, "run": None, "protocol": "random"}))
     return g
 
 
-def _encoder_tasks(g: Graph, s: StudySettings) -> tuple[str, ...]:
+PRETRAINED: tuple[str, ...] = ("sim", "ssl")
+"""Encoder weights the study pre-trains itself (a ``pretrain`` task: ``sim`` or ``ssl`` objective)."""
+
+
+def _encoder_tasks(g: Graph, s: StudySettings, encoder: str) -> tuple[str, ...]:
+    """The pretrain (when the study builds the weights) and features tasks of ``encoder``; the
+    study's own encoder keeps the plain names ``pretrain`` and ``features``."""
+    suffix = "" if encoder == s.encoder_weights else f"-{encoder}"
     deps: tuple[str, ...] = ("collect",)
-    if s.encoder_weights == "sim":
-        g.add(Task("pretrain", "pretrain", {"seed": 0}, exclusive=True))
-        deps += ("pretrain",)
-    g.add(Task("features", "features", {"encoder_weights": s.encoder_weights}, deps, exclusive=True))
-    return deps + ("features",)
+    if encoder in PRETRAINED:
+        params = {"seed": 0} if encoder == "sim" else {"seed": 0, "objective": encoder}
+        g.add(Task(f"pretrain{suffix}", "pretrain", params, exclusive=True))
+        deps += (f"pretrain{suffix}",)
+    g.add(Task(f"features{suffix}", "features", {"encoder_weights": encoder}, deps, exclusive=True))
+    return deps + (f"features{suffix}",)
 
 
 def _meta(net: Network, **extra: Any) -> dict:
-    return {"network_id": net.network_id, "controller": net.controller, "horizon": net.horizon, "seed": net.seed,
-            "run": f"runs/{net.run_name}", **extra}
+    return {"network_id": net.network_id, "row_id": net.row_id, "variant": net.variant,
+            "controller": net.controller, "horizon": net.horizon, "seed": net.seed, "encoder": net.encoder,
+            "select": net.select, "run": f"runs/{net.run_name}", **extra}
 
 
 def _train_task(g: Graph, s: StudySettings, net: Network, deps: tuple[str, ...]) -> None:
@@ -200,7 +256,7 @@ def _train_task(g: Graph, s: StudySettings, net: Network, deps: tuple[str, ...])
 
 def _eval_task(g: Graph, s: StudySettings, net: Network, protocol: str) -> None:
     if protocol == "trajectory":
-        params = eval_params(s, "fixed", episodes=1, peg_offset=s.trajectory_offset, batch=1)
+        params = eval_params(s, "fixed", episodes=1, peg_offset=s.trajectory_offset, batch=1, trace="all")
     else:
         params = eval_params(s, protocol)
     g.add(Task(f"eval/{net.run_name}/{protocol}", "eval", {**params, "policy": "checkpoint"},
@@ -392,16 +448,22 @@ def _collect(ctx: Context) -> dict:
 
 @kind("pretrain")
 def _pretrain(ctx: Context) -> dict:
+    objective = ctx.params.get("objective", "sim")
+    if objective == "ssl":
+        from pih.policies.pretrain_ssl import ensure_ssl_encoder
+
+        return {"path": str(ensure_ssl_encoder(seed=ctx.params["seed"], progress=False))}
     from pih.policies.pretrain import ensure_sim_encoder
 
     return {"path": str(ensure_sim_encoder(seed=ctx.params["seed"], progress=False))}
 
 
 def _weights_spec(ctx: Context, spec: str) -> str:
-    """The encoder weights a task uses: the ``pretrain`` task's file when it has one (so every task
+    """The encoder weights a task uses: its ``pretrain`` task's file when it has one (so every task
     of a study uses exactly those weights, even if the code's cache key has changed since), else
     ``spec`` as configured."""
-    return str(ctx.input("pretrain")) if "pretrain" in ctx.run.inputs else spec
+    pretrained = [path for name, path in ctx.run.inputs.items() if name.startswith("pretrain")]
+    return str(pretrained[0]) if pretrained else spec
 
 
 @kind("features")
@@ -457,7 +519,7 @@ def _eval_settings(p: Mapping[str, Any]) -> "Any":
     hole = p["hole"] if isinstance(p["hole"], str) else tuple(p["hole"])
     offset = None if p.get("peg_offset") is None else tuple(p["peg_offset"])
     return EvalSettings(episodes=p["episodes"], hole=hole, seed=p["seed"], batch=p["batch"],
-                        max_steps=p["max_steps"], peg_offset=offset)
+                        max_steps=p["max_steps"], peg_offset=offset, trace=p.get("trace", "off"))
 
 
 # ---------------------------------------------------------------------------------------- planning

@@ -1,0 +1,158 @@
+"""The study's statistics on constructed outcomes: paired effects, their intervals, the exact
+test and the verdicts (pih.study.stats), and the paper's questions built on them (pih.study.questions)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pih.study import stats
+from pih.study.questions import Question, Side, answer, confounder_questions, paper_questions
+
+
+def _outcomes(rate: float, shape: tuple[int, ...], seed: int) -> np.ndarray:
+    return (np.random.default_rng(seed).random(shape) < rate).astype(float)
+
+
+# ------------------------------------------------------------------ effects and intervals
+def test_identical_sides_have_zero_effect_and_an_interval_of_zero() -> None:
+    a = _outcomes(0.6, (3, 50), 0)
+    e = stats.paired_effect(a, a.copy(), resamples=500)
+    assert (e.effect, e.low, e.high, e.a_only, e.b_only, e.p_exact) == (0.0, 0.0, 0.0, 0, 0, 1.0)
+    assert stats.verdict(e) == "undecided"
+
+
+def test_effect_is_the_mean_paired_difference_in_points() -> None:
+    a = np.zeros((2, 10))
+    b = np.zeros((2, 10))
+    a[:, :6] = 1  # a inserts 60 %, b inserts 30 %, b's successes inside a's
+    b[:, :3] = 1
+    e = stats.paired_effect(a, b, resamples=500)
+    assert e.effect == pytest.approx(30.0) and (e.a_full, e.b_full) == (60.0, 30.0)
+    assert (e.a_only, e.b_only, e.n) == (6, 0, 20)
+    assert e.p_exact == pytest.approx(2 * 0.5 ** 6)
+
+
+def test_a_large_consistent_effect_is_supported_and_its_mirror_contradicted() -> None:
+    a, b = _outcomes(0.9, (3, 50), 1), _outcomes(0.3, (3, 50), 2)
+    e = stats.paired_effect(a, b, resamples=2000)
+    assert 0 < e.low < e.effect < e.high
+    assert stats.verdict(e, +1) == "supported" and stats.verdict(e, -1) == "contradicted"
+    mirror = stats.paired_effect(b, a, resamples=2000)
+    assert mirror.effect == pytest.approx(-e.effect) and stats.verdict(mirror, +1) == "contradicted"
+
+
+def test_a_small_effect_on_few_trials_is_undecided() -> None:
+    a, b = np.zeros((1, 20)), np.zeros((1, 20))
+    a[0, :11], b[0, :10] = 1, 1
+    assert stats.verdict(stats.paired_effect(a, b, resamples=2000)) == "undecided"
+
+
+def test_interval_covers_the_true_difference_about_95_percent_of_the_time() -> None:
+    """Coverage on simulated studies: 3 seeds x 50 conditions, true rates 0.7 against 0.5."""
+    hits, trials = 0, 120
+    for t in range(trials):
+        rng = np.random.default_rng(100 + t)
+        a, b = (rng.random((3, 50)) < 0.7).astype(float), (rng.random((3, 50)) < 0.5).astype(float)
+        e = stats.paired_effect(a, b, resamples=1000)
+        hits += e.low <= 20.0 <= e.high
+    assert 0.85 <= hits / trials <= 0.995
+
+
+def test_seed_variation_widens_the_interval() -> None:
+    """Seeds that disagree (one network much better than the others) widen the two-stage interval
+    beyond the one of seeds that agree, at the same mean effect."""
+    n = 60
+    agree_a = np.tile((np.arange(n) < 42).astype(float), (3, 1))  # 70 % every seed
+    spread_a = np.stack([(np.arange(n) < m).astype(float) for m in (18, 48, 60)])  # 30 / 80 / 100 %
+    b = np.tile((np.arange(n) < 30).astype(float), (3, 1))
+    narrow = stats.paired_effect(agree_a, b, resamples=2000)
+    wide = stats.paired_effect(spread_a, b, resamples=2000)
+    assert narrow.effect == pytest.approx(wide.effect)
+    assert wide.high - wide.low > 2 * (narrow.high - narrow.low)
+
+
+def test_bootstrap_is_reproducible() -> None:
+    a, b = _outcomes(0.6, (3, 50), 3), _outcomes(0.5, (3, 50), 4)
+    assert stats.paired_bootstrap(a, b, 800) == stats.paired_bootstrap(a, b, 800)
+
+
+@pytest.mark.parametrize(("a", "b", "message"), [
+    (np.zeros((2, 5)), np.zeros((2, 4)), "one non-empty shape"),
+    (np.full((2, 5), 0.5), np.zeros((2, 5)), "0 or 1"),
+    (np.zeros((0, 5)), np.zeros((0, 5)), "one non-empty shape"),
+])
+def test_bad_outcome_arrays_raise(a: np.ndarray, b: np.ndarray, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        stats.paired_effect(a, b, resamples=10)
+
+
+def test_mcnemar_exact_matches_the_binomial_tail() -> None:
+    assert stats.mcnemar_exact(0, 0) == 1.0
+    assert stats.mcnemar_exact(5, 5) == 1.0
+    assert stats.mcnemar_exact(10, 0) == pytest.approx(2 * 0.5 ** 10)
+    assert stats.mcnemar_exact(8, 2) == pytest.approx(2 * sum(math.comb(10, i) for i in range(3)) / 2 ** 10)
+    assert stats.mcnemar_exact(2, 8) == stats.mcnemar_exact(8, 2)
+
+
+def test_wilson_interval_and_seed_spread() -> None:
+    lo, hi = stats.wilson_interval(20, 20)
+    assert hi == 1.0 and lo == pytest.approx(0.8389, abs=1e-4)
+    assert stats.seed_mean_std([80.0, 90.0, 100.0]) == (90.0, pytest.approx(10.0))
+    assert stats.seed_mean_std([70.0]) == (70.0, None)
+
+
+# ------------------------------------------------------------------ the paper's questions
+def _table(rates: dict[str, float], seeds: int = 3, n: int = 50):
+    """Outcomes of constructed networks, paired: the same initial condition is easy or hard for all."""
+    difficulty = np.random.default_rng(7).random((seeds, n))
+
+    def outcomes(network: str, protocol: str) -> dict[int, np.ndarray]:
+        key = f"{network}/{protocol}"
+        if key not in rates:
+            return {}
+        return {s: (difficulty[s] < rates[key]).astype(float) for s in range(seeds)}
+    return outcomes
+
+
+def test_a_question_pairs_each_network_with_its_own_protocol_and_pools_the_pairs() -> None:
+    q = next(q for q in paper_questions() if q.label.startswith("K = 2 vs K = 1"))
+    assert len(q.pairs) == 7
+    assert q.pairs[0][0].resolved() == ("2.1", "random") and q.pairs[1][0].resolved() == ("2.2", "fixed")
+    rates = {f"{k}.{i}/{'random' if i in (1, 4, 7) else 'fixed'}": (0.9 if k == 2 else 0.5)
+             for k in (1, 2) for i in range(1, 8)}
+    a = answer(q, _table(rates), resamples=1000)
+    assert a is not None and a.verdict == "supported" and len(a.used_pairs) == 7
+    assert a.effect.effect == pytest.approx(40.0, abs=4.0) and a.effect.n == 7 * 3 * 50
+
+
+def test_missing_networks_drop_out_of_a_pooled_question() -> None:
+    q = next(q for q in paper_questions() if q.label.startswith("K = 2 vs K = 1"))
+    a = answer(q, _table({"2.1/random": 0.2, "1.1/random": 0.8}), resamples=500)
+    assert a is not None and a.used_pairs == (("2.1", "1.1"),) and a.verdict == "contradicted"
+    assert answer(q, _table({}), resamples=10) is None
+
+
+def test_goal_independence_pairs_the_same_network_under_both_protocols() -> None:
+    q = next(q for q in paper_questions() if q.question == "goal independence")
+    assert all(a.network_id == b.network_id and (a.protocol, b.protocol) == ("fixed", "random") for a, b in q.pairs)
+    assert len(q.pairs) == 12
+
+
+def test_confounder_questions_use_the_variant_rows_and_the_paper_rows_at_k1_for_selection() -> None:
+    qs = confounder_questions(["select-1step"], ["resnet", "resnet+ft"])
+    horizon = next(q for q in qs if q.question == "horizon [select-1step]" and q.label.startswith("K = 2"))
+    assert [(a.network_id, b.network_id) for a, b in horizon.pairs] == [("2.1@select-1step", "1.1"),
+                                                                        ("2.4@select-1step", "1.4")]
+    direct = next(q for q in qs if q.question == "confounder select-1step" and q.label.startswith("x.1"))
+    assert [(a.network_id, b.network_id) for a, b in direct.pairs] == [("2.1", "2.1@select-1step"),
+                                                                       ("3.1", "3.1@select-1step")]
+    assert Side("2.1@enc-random").resolved() == ("2.1@enc-random", "random")
+
+
+def test_claims_in_the_other_direction_flip_the_verdict() -> None:
+    q = Question("t", "t", "b beats a", ((Side("1.1"), Side("1.4")),), sign=-1)
+    a = answer(q, _table({"1.1/random": 0.3, "1.4/random": 0.9}), resamples=1000)
+    assert a is not None and a.effect.effect < 0 and a.verdict == "supported"
