@@ -239,3 +239,39 @@ def test_a_deployed_policy_uses_every_core_and_rollout_workers_one(trained: dict
     assert OnnxSource(trained["onnx"]["eef"]).threads == 1
     with pytest.raises(PihError, match="threads must be >= 1"):
         session_options(threads=0)
+
+
+# ------------------------------------------------------------------ int8
+def test_int8_export_is_calibrated_on_the_training_data_and_close_to_fp32(trained: dict, tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture) -> None:
+    from pih.cli import main
+    from pih.export import OnnxPolicy
+    from pih.quantize import INT8_P99_TOLERANCE_MM, action_error, recorded_observations
+
+    out = tmp_path / "int8.onnx"
+    assert main(["export", "--checkpoint", str(trained["runs"]["resnet+ft-feat"]), "--out", str(out),
+                 "--precision", "int8"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1].startswith("int8: ") and "action error against fp32" in lines[-1]
+    int8, fp32 = OnnxPolicy(out), OnnxPolicy(trained["onnx"]["resnet+ft-feat"])
+    assert (int8.precision, fp32.precision) == ("int8", "fp32")
+    assert int8.spec == fp32.spec and int8.env_config == fp32.env_config
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(str(out)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # QDQ: the convolutions run in int8
+    check = recorded_observations(trained["demos"], "test", int8.keys, 64)
+    error = action_error(fp32, int8, check)
+    assert 0 < error.p99_mm <= INT8_P99_TOLERANCE_MM  # reduced precision: close, not equal
+
+
+def test_int8_export_without_its_demonstrations_is_one_line_and_writes_nothing(trained: dict, tmp_path: Path,
+                                                                              capsys: pytest.CaptureFixture) -> None:
+    from pih.cli import main
+
+    out = tmp_path / "int8.onnx"
+    code = main(["export", "--checkpoint", str(trained["runs"]["resnet+ft-feat"]), "--out", str(out),
+                 "--precision", "int8", "--calibration-data", str(tmp_path / "missing.hdf5")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "int8 calibration needs the demonstrations" in err[0]
+    assert not out.exists() and not list(tmp_path.iterdir())

@@ -252,6 +252,8 @@ class OnnxPolicy:
         if set(self.keys) != set(self.spec.keys):
             raise PihError(f"{self.path}: graph inputs {list(self.keys)} differ from the controller's keys {list(self.spec.keys)}")
         self._image_shape = _image_shape(self.env_config)
+        self.precision: str = str(self.metadata.get("precision", "fp32"))
+        """``fp32`` (:func:`export`) or ``int8`` (:mod:`pih.quantize`)."""
 
     @property
     def env_config(self) -> dict:

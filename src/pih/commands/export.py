@@ -19,13 +19,45 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--checkpoint", type=Path, required=True, help="run folder written by `pih train`")
     p.add_argument("--out", type=Path, default=Path("policy.onnx"), help="ONNX file to write (default policy.onnx)")
     p.add_argument("--force", action="store_true", help="replace an existing --out file")
+    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+                   help="fp32 (default), or int8: ONNX Runtime static quantisation calibrated on the training "
+                        "split of the checkpoint's demonstrations, checked against fp32 on its test split "
+                        "(bf16: ONNX Runtime's CPU provider has no bf16 kernels)")
+    p.add_argument("--calibration-data", type=Path, default=None,
+                   help="demonstration file for int8 calibration and its check (default: the checkpoint's own)")
     p.set_defaults(func=run)
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    """Export as ``args`` say; print one summary line; exit status 0."""
-    from pih.export import export
+def _calibration_data(args: argparse.Namespace) -> Path:
+    from pih.errors import PihError
+    from pih.evaluate import read_checkpoint_config
 
-    print(export(args.checkpoint, args.out, force=args.force).line())
+    if args.calibration_data is not None:
+        path = args.calibration_data
+    else:
+        path = Path(str((read_checkpoint_config(args.checkpoint).get("dataset") or {}).get("path", "")))
+    if not path.is_file():
+        raise PihError(f"int8 calibration needs the demonstrations the checkpoint was trained on ({path} is not a "
+                       "file); pass --calibration-data DEMOS.hdf5")
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export as ``args`` say; print one summary line per file written; exit status 0."""
+    import tempfile
+
+    from pih.export import _check_out, export
+
+    if args.precision == "fp32":
+        print(export(args.checkpoint, args.out, force=args.force).line())
+        return 0
+    from pih.quantize import quantize_policy
+
+    _check_out(args.out, args.force)
+    data = _calibration_data(args)
+    with tempfile.TemporaryDirectory(prefix="pih-export-") as tmp:
+        fp32 = Path(tmp) / "fp32.onnx"
+        print(export(args.checkpoint, fp32).line().replace(str(fp32), "(fp32 reference)"))
+        print(quantize_policy(fp32, args.out, data).line())
     return 0

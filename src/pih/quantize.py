@@ -1,0 +1,153 @@
+"""Reduced-precision exports: an fp32 ONNX policy (:mod:`pih.export`) quantised to int8.
+
+``int8``: ONNX Runtime's static quantisation (``onnxruntime.quantization.quantize_static``) in
+QDQ format, weights int8 per output channel, activations uint8 per tensor, calibrated (min/max)
+on recorded observations of the training split of the checkpoint's own demonstrations (the
+images, F/T and tip positions the controller was trained on), so the activation ranges are the
+ones the controller meets. ONNX Runtime runs the quantised convolutions and matrix products with
+its int8 kernels (AMX / VNNI where the CPU has them). The fp32 graph's uint8 image input, its
+casts and the normalisation stay as they are; only the convolutions, matrix products and their
+neighbours are quantised.
+
+``bf16`` is not offered: ONNX Runtime's CPU execution provider has no bfloat16 arithmetic
+kernels (a bf16 graph with compute ops fails to load; onnxruntime issue #28768), so a bf16 ONNX
+file could not run where ``OnnxPolicy`` runs.
+
+Correctness: :func:`action_error` compares the quantised policy with the fp32 one on recorded
+observations (the test split) in millimetres; :func:`quantize_policy` refuses a result whose
+99th-percentile action error exceeds :data:`INT8_P99_TOLERANCE_MM`. The closed-loop check is a
+paired evaluation (``pih eval --onnx`` of both files with one seed: same initial conditions).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import numpy as np
+
+from pih.errors import PihError
+
+PRECISIONS: tuple[str, ...] = ("fp32", "int8")
+"""What ``pih export --precision`` writes."""
+CALIBRATION_SAMPLES = 256
+"""Training-split observations the int8 calibration runs (evenly spaced over the split)."""
+CHECK_SAMPLES = 512
+"""Test-split observations the action-error check compares."""
+INT8_P99_TOLERANCE_MM = 0.2
+"""Largest 99th-percentile |int8 - fp32| action error accepted, mm (the radial gap is 0.35 mm,
+one action at most 2 mm)."""
+
+
+@dataclass(frozen=True)
+class ActionError:
+    """|quantised - fp32| actions over recorded observations, mm: max, 99th percentile and mean
+    of the per-sample largest axis error, and the number of samples."""
+
+    max_mm: float
+    p99_mm: float
+    mean_mm: float
+    samples: int
+
+    def to_dict(self) -> dict:
+        return {"max_mm": self.max_mm, "p99_mm": self.p99_mm, "mean_mm": self.mean_mm, "samples": self.samples}
+
+
+def recorded_observations(data: Path, split: str, keys: tuple[str, ...], count: int) -> dict[str, np.ndarray]:
+    """``count`` observations (evenly spaced) of ``split`` of a demonstration file, the ``keys``
+    a controller reads: ``image`` (N, 60, 60, 3) uint8, ``ft`` (N, 6), ``ee`` (N, 3) float32."""
+    from pih.data.hdf5 import load_split
+
+    arrays = load_split(data, split, keys).arrays
+    n = len(arrays[keys[0]])
+    if n == 0:
+        raise PihError(f"{data}: the {split} split has no samples to calibrate or check with")
+    rows = np.unique(np.linspace(0, n - 1, min(count, n)).astype(int))
+    return {k: np.ascontiguousarray(arrays[k][rows]) for k in keys}
+
+
+class _Reader:
+    """ONNX Runtime's calibration reader protocol over stacked observations, a few at a time."""
+
+    def __init__(self, observations: Mapping[str, np.ndarray], batch: int = 16) -> None:
+        self._batches = self._iterate(observations, batch)
+
+    @staticmethod
+    def _iterate(observations: Mapping[str, np.ndarray], batch: int) -> Iterator[dict[str, np.ndarray]]:
+        n = len(next(iter(observations.values())))
+        for start in range(0, n, batch):
+            yield {k: v[start:start + batch] for k, v in observations.items()}
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._batches, None)
+
+
+def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray]) -> None:
+    """Write the int8 QDQ model of ``fp32_path`` to ``out`` (the caller makes it atomic), its
+    metadata kept with ``precision`` set to ``int8``."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with tempfile.TemporaryDirectory(prefix="pih-quant-") as tmp:
+        prepared = Path(tmp) / "prepared.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        quantize_static(str(prepared), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
+                        per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
+                        calibrate_method=CalibrationMethod.MinMax)
+    model = onnx.load(str(out))
+    meta = {p.key: p.value for p in onnx.load(str(fp32_path)).metadata_props}
+    meta["precision"] = "int8"
+    onnx.helper.set_model_props(model, meta)
+    onnx.save(model, str(out))
+
+
+def action_error(reference: object, candidate: object, observations: Mapping[str, np.ndarray]) -> ActionError:
+    """Per-sample largest-axis |candidate - reference| action (mm) over ``observations``; both
+    policies have ``select_actions``."""
+    a = np.asarray(reference.select_actions(observations), dtype=float)
+    b = np.asarray(candidate.select_actions(observations), dtype=float)
+    err = np.abs(a - b).max(axis=1) * 1000.0
+    return ActionError(float(err.max()), float(np.percentile(err, 99)), float(err.mean()), len(err))
+
+
+@dataclass(frozen=True)
+class QuantSummary:
+    """What :func:`quantize_policy` wrote and how far its actions are from fp32's."""
+
+    out: Path
+    precision: str
+    file_bytes: int
+    error: ActionError
+    seconds: float
+
+    def line(self) -> str:
+        e = self.error
+        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB; action error against fp32 over "
+                f"{e.samples} test-split observations: max {e.max_mm:.3f} mm, p99 {e.p99_mm:.3f} mm, "
+                f"mean {e.mean_mm:.4f} mm ({self.seconds:.1f} s)")
+
+
+def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
+    """The int8 export of the fp32 ONNX policy ``fp32_path`` at ``out`` (atomically), calibrated
+    on ``data``'s training split and checked on its test split; :class:`PihError` when the
+    action error exceeds :data:`INT8_P99_TOLERANCE_MM`."""
+    from pih.export import OnnxPolicy
+    from pih.io import atomic_path
+
+    start = time.perf_counter()
+    reference = OnnxPolicy(fp32_path)
+    keys = reference.keys
+    calibration = recorded_observations(data, "train", keys, CALIBRATION_SAMPLES)
+    check = recorded_observations(data, "test", keys, CHECK_SAMPLES)
+    with atomic_path(out) as tmp:
+        quantize_int8(fp32_path, tmp, calibration)
+        error = action_error(reference, OnnxPolicy(tmp), check)
+        if not error.p99_mm <= INT8_P99_TOLERANCE_MM:
+            raise PihError(f"int8 export disagrees with fp32: p99 action error {error.p99_mm:.3f} mm > "
+                           f"{INT8_P99_TOLERANCE_MM} mm on {error.samples} test-split observations; keep fp32")
+    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start)
