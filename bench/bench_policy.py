@@ -11,6 +11,11 @@ the weights) is timed on its recorded observations, >= 1000 calls per path after
 - ONNX Runtime: ``pih.export.OnnxPolicy.select_action`` on the file ``pih export`` writes, graph
   optimisation ``all``, on one intra-op thread and on every core (``OnnxPolicy``'s default, the
   deployment path whose figures are checked against the targets);
+- ONNX Runtime on the int8 export (``pih export --precision int8``: static QDQ quantisation
+  calibrated on the training split), on one thread and on every core: the reduced-precision
+  path, checked against the fp32 file to :data:`pih.quantize.INT8_P99_TOLERANCE_MM` instead of
+  1e-5 m, with the second round's targets (p50 <= 1 ms and p99 <= 2 ms on all cores, p50 <= 2 ms
+  on one thread);
 - ``torch.compile`` (of the channels_last module) only with ``PIH_BENCH_COMPILE=1``: 15 s to
   minutes of compilation on 2 cores, and it was not faster than channels_last alone here.
 
@@ -45,10 +50,14 @@ BLOCK = 100
 WARMUP = 50
 TOLERANCE = 1e-5
 P50_TARGET_MS, P99_TARGET_MS = 2.0, 5.0
+INT8_TARGETS_MS = {"all": (1.0, 2.0), "one": (2.0, None)}
+"""(p50, p99) targets of the int8 paths, ms (issue: a sub-millisecond policy)."""
 
 EAGER = "eager PyTorch (Policy.select_action), 1 thread"
 ORT_ONE = "ONNX Runtime, 1 thread"
 ORT_ALL = "ONNX Runtime, all cores (OnnxPolicy default)"
+INT8_ONE = "ONNX Runtime int8, 1 thread"
+INT8_ALL = "ONNX Runtime int8, all cores"
 
 Obs = Mapping[str, np.ndarray]
 Act = Callable[[Obs], np.ndarray]
@@ -88,18 +97,34 @@ def jit_frozen(policy, row: Obs) -> torch.nn.Module:
         return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
 
-def paths(policy, onnx_path: Path, rows: list) -> dict[str, tuple[int, Act]]:
+def paths(policy, onnx_path: Path, rows: list, int8_path: Path | None = None) -> dict[str, tuple[int, Act]]:
     """Every timed path as ``name -> (torch threads, act)``."""
     from pih.export import OnnxPolicy, deployment_threads
 
     cores = deployment_threads()
-    return {
+    out = {
         EAGER: (1, policy.select_action),
         f"eager PyTorch, {cores} torch threads": (cores, policy.select_action),
         "PyTorch jit trace+freeze, 1 thread": (1, _torch_path(policy, jit_frozen(policy, rows[0]))),
         ORT_ONE: (1, OnnxPolicy(onnx_path, threads=1).select_action),
         ORT_ALL: (1, OnnxPolicy(onnx_path).select_action),
     }
+    if int8_path is not None:
+        out[INT8_ONE] = (1, OnnxPolicy(int8_path, threads=1).select_action)
+        out[INT8_ALL] = (1, OnnxPolicy(int8_path).select_action)
+    return out
+
+
+def int8_error_figure(onnx_path: Path, int8_path: Path, demos: Path) -> Figure:
+    """The int8 file's action error against the fp32 file on recorded observations, mm."""
+    from pih.export import OnnxPolicy
+    from pih.quantize import INT8_P99_TOLERANCE_MM, action_error, recorded_observations
+
+    fp32 = OnnxPolicy(onnx_path)
+    error = action_error(fp32, OnnxPolicy(int8_path), recorded_observations(demos, "test", fp32.keys, 512))
+    return Figure("int8 action error p99 against fp32 (recorded test-split observations)", error.p99_mm, "mm",
+                  f"<= {INT8_P99_TOLERANCE_MM}", error.p99_mm <= INT8_P99_TOLERANCE_MM,
+                  f"max {error.max_mm:.3f} mm, mean {error.mean_mm:.4f} mm over {error.samples} observations")
 
 
 def compiled_path(policy, rows: list) -> tuple[Act, float]:
@@ -149,27 +174,36 @@ def time_in_rounds(paths: dict[str, tuple[int, Act]], rows: list, calls: int = C
     return times
 
 
-def _latency_figures(name: str, t: Timings, target: bool) -> list[Figure]:
+def _targets(name: str) -> tuple[float | None, float | None]:
+    if name == ORT_ALL:
+        return P50_TARGET_MS, P99_TARGET_MS
+    if name == INT8_ALL:
+        return INT8_TARGETS_MS["all"]
+    if name == INT8_ONE:
+        return INT8_TARGETS_MS["one"]
+    return None, None
+
+
+def _latency_figures(name: str, t: Timings) -> list[Figure]:
     p, c = percentiles_ms(t.wall), percentiles_ms(t.cpu)
     note = f"{len(t.wall)} calls; CPU time p50 {c[50]:.2f} ms, p99 {c[99]:.2f} ms"
-    checks = [(f"<= {P50_TARGET_MS}", p[50] <= P50_TARGET_MS), (f"<= {P99_TARGET_MS}", p[99] <= P99_TARGET_MS)]
-    if not target:
-        checks = [("", None), ("", None)]
+    checks = [(f"<= {bound}", p[q] <= bound) if bound is not None else ("", None)
+              for q, bound in zip((50, 99), _targets(name))]
     return [Figure(f"latency p50, {name}", p[50], "ms", *checks[0], note),
             Figure(f"latency p99, {name}", p[99], "ms", *checks[1], note)]
 
 
-def measure(run_dir: Path, onnx_path: Path, rows: list) -> list[Figure]:
+def measure(run_dir: Path, onnx_path: Path, rows: list, int8_path: Path | None = None) -> list[Figure]:
     from pih.policies.policy import Policy
 
     policy = Policy.load(run_dir)
     load_before = load_average()
-    timed = paths(policy, onnx_path, rows)
+    timed = paths(policy, onnx_path, rows, int8_path)
     compile_seconds = None
     if os.environ.get("PIH_BENCH_COMPILE") == "1":
         act, compile_seconds = compiled_path(policy, rows)
         timed["torch.compile (inductor), channels_last, 1 thread"] = (1, act)
-    check_same({name: act for name, (_, act) in timed.items()}, policy.select_action, rows)
+    check_same({name: act for name, (_, act) in timed.items() if "int8" not in name}, policy.select_action, rows)
     times = time_in_rounds(timed, rows)
     return summarise(times, compile_seconds, (load_before, load_average())) + [flop_bound()]
 
@@ -191,10 +225,10 @@ def summarise(times: dict[str, Timings], compile_seconds: float | None,
               loads: tuple[float, float]) -> list[Figure]:
     figures: list[Figure] = []
     for name, seconds in times.items():
-        figures += _latency_figures(name, seconds, target=name == ORT_ALL)
+        figures += _latency_figures(name, seconds)
     p_eager = percentiles_ms(times[EAGER].wall)
     best = min(times, key=lambda n: percentiles_ms(times[n].wall)[50])
-    for name in (ORT_ONE, ORT_ALL):
+    for name in (n for n in (ORT_ONE, ORT_ALL, INT8_ONE, INT8_ALL) if n in times):
         p = percentiles_ms(times[name].wall)
         figures.append(Figure(f"latency p50 speed-up, {name} over eager 1 thread", p_eager[50] / p[50], "x",
                               note=f"same run; p99 ratio {p_eager[99] / p[99]:.2f}; fastest p50: {best}"))
@@ -207,10 +241,13 @@ def summarise(times: dict[str, Timings], compile_seconds: float | None,
 
 def run() -> list[Figure]:
     from pih.export import export
+    from pih.quantize import quantize_policy
 
     with temporary_cache(), tempfile.TemporaryDirectory(prefix="pih-bench-policy-") as tmp:
         root = Path(tmp)
         demos = tiny_dataset(root)
         run_dir = tiny_checkpoint(demos, CONTROLLER, root / "run")
         onnx_path = export(run_dir, root / "policy.onnx").out
-        return measure(run_dir, onnx_path, recorded_rows(demos))
+        int8_path = quantize_policy(onnx_path, root / "policy.int8.onnx", demos).out
+        figures = measure(run_dir, onnx_path, recorded_rows(demos), int8_path)
+        return figures + [int8_error_figure(onnx_path, int8_path, demos)]

@@ -26,7 +26,6 @@ The record (``docs/ARCHITECTURE.md``, "Evaluation record") is a JSON-able dict; 
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -39,6 +38,7 @@ import numpy as np
 
 from pih.envs.outcomes import OUTCOMES
 from pih.errors import PihError
+from pih.threads import SMALL_NETWORK_THREADS, limit_threads  # noqa: F401  (limit_threads: re-exported)
 
 if TYPE_CHECKING:
     from pih.envs.peg_in_hole import EnvConfig
@@ -604,21 +604,13 @@ _WORKER: dict[str, Any] = {}
 """The policy loaded in a worker process (set by :func:`_init_worker`, in workers only)."""
 
 
-def limit_threads(n: int) -> None:
-    """Use ``n`` threads for torch (if imported) and for BLAS/OpenMP pools started later."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(n)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(n)
-
-
 def _init_worker(source: PolicySource) -> None:
-    limit_threads(1)
+    limit_threads(SMALL_NETWORK_THREADS)
     try:
         _WORKER["policy"] = source.load()
     except Exception as exc:  # noqa: BLE001 - re-raised by the first chunk, as itself
         _WORKER["error"] = exc  # raising here would only break the pool, hiding the message
-    limit_threads(1)  # torch is imported by now if the policy uses it
+    limit_threads(SMALL_NETWORK_THREADS)  # torch is imported by now if the policy uses it
 
 
 def _worker_chunk(env_config: EnvConfig, episodes: list[int], settings: EvalSettings,
@@ -638,7 +630,7 @@ def _spawn_pool(workers: int, source: PolicySource) -> ProcessPoolExecutor:
 def _run_in_process(source: PolicySource, env_config: EnvConfig, settings: EvalSettings,
                     video_dir: Path | None, tick: Callable[[int], None]) -> list[EpisodeRecord]:
     saved = _torch_threads()
-    limit_threads(1)
+    limit_threads(SMALL_NETWORK_THREADS)
     try:
         policy = source.load()
         records: list[EpisodeRecord] = []

@@ -195,15 +195,15 @@ def _image_shape(env_config: Mapping[str, Any]) -> tuple[int, int, int]:
 
 # ------------------------------------------------------------------------------------ runtime
 def deployment_threads() -> int:
-    """Intra-op threads of a deployed policy: every core this process may run on.
+    """Intra-op threads of a deployed policy (:func:`pih.threads.deployment_threads`: every core).
 
     A control loop waits for its action, so the policy may use the whole machine while it runs:
     on the 2-core benchmark machine, batch-1 latency is ~1.7 ms on 2 threads against ~3 ms on one
     (``make bench``, policy). Rollouts in parallel workers pass ``threads=1`` instead.
     """
-    from pih.threads import available_cores
+    from pih.threads import deployment_threads as policy
 
-    return available_cores()
+    return policy()
 
 
 def session_options(threads: int | None = None, optimization: str = "all"):

@@ -4,13 +4,23 @@
   2-core machine with anything else running, 2 threads made small MLPs 5-40x slower.
 - Large convolutions (feature extraction, a deployed policy waiting in a control loop): every
   core this process may run on (:func:`available_cores`).
+
+Every thread count of the project comes from here: :data:`SMALL_NETWORK_THREADS` (frozen-encoder
+training, evaluation workers, the study's ordinary tasks), :func:`parallel_workers` (processes
+of ``pih eval`` and ``pih reproduce``), :func:`task_cores` (an exclusive study task gets every
+worker's core), :func:`deployment_threads` (a deployed policy) and :func:`limit_threads`, which
+applies a count to torch and to the BLAS/OpenMP pools a process starts later.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from typing import Iterator
+
+SMALL_NETWORK_THREADS = 1
+"""Torch threads of small-network work: frozen-encoder training, rollouts, ordinary study tasks."""
 
 
 def available_cores() -> int:
@@ -35,3 +45,35 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(saved)
+
+
+def parallel_workers(requested: int | None = None) -> int:
+    """Worker processes for parallel evaluation chunks or study tasks: ``requested`` when given
+    (>= 1), else every core this process may use."""
+    return requested if requested else available_cores()
+
+
+def task_cores(exclusive: bool, workers: int) -> int:
+    """Cores a study task may use: an exclusive one (collection, pre-training, features) runs alone
+    on every worker's core; the others one each."""
+    return max(1, workers) if exclusive else SMALL_NETWORK_THREADS
+
+
+def deployment_threads() -> int:
+    """Intra-op threads of a deployed policy: every core this process may run on (a control loop
+    waits for its action, so the policy may use the whole machine while it runs)."""
+    return available_cores()
+
+
+def training_threads(finetune: bool) -> int | None:
+    """Torch threads of ``pih train``: :data:`SMALL_NETWORK_THREADS` with the frozen encoder (a
+    small MLP on cached features); None (torch's default, every core) when fine-tuning the encoder."""
+    return None if finetune else SMALL_NETWORK_THREADS
+
+
+def limit_threads(n: int) -> None:
+    """Use ``n`` threads for torch (if imported) and for BLAS/OpenMP pools started later."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(n)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -95,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
     env_config = _env_config(args.env_config)
     settings = EvalSettings(episodes=args.episodes, hole=resolve_hole(args.hole, source), seed=args.seed,
                             batch=args.batch, max_steps=args.max_steps, trace=args.trace)
-    workers = args.workers or os.cpu_count() or 1
+    from pih.threads import parallel_workers
+
+    workers = parallel_workers(args.workers)
     record = evaluate(source, settings, workers=workers, env_config=env_config, video_dir=args.video,
                       progress=not args.no_progress)
     if args.json is not None:

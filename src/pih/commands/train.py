@@ -68,15 +68,16 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
 
 
 def _set_threads(args: argparse.Namespace) -> None:
-    import torch
+    import torch  # noqa: F401  (imported first, so limit_threads reaches its pool)
 
     from pih.errors import PihError
+    from pih.threads import limit_threads, training_threads
 
-    threads = args.threads if args.threads is not None else (None if args.finetune else 1)
+    threads = args.threads if args.threads is not None else training_threads(args.finetune)
     if threads is not None:
         if threads < 1:
             raise PihError("--threads must be >= 1")
-        torch.set_num_threads(threads)
+        limit_threads(threads)
 
 
 def _feature_threads(args: argparse.Namespace) -> int | None:

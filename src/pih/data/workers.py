@@ -14,7 +14,7 @@ import os
 import signal
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Iterator, Sequence
 
 from pih.data.episodes import episode_seed, make_env, make_expert, run_expert_episode
 from pih.data.shards import ShardInfo, write_shard
@@ -135,6 +135,7 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
 
 
 def default_workers() -> int:
-    """The cores this process may use."""
-    getter: Callable[[int], set[int]] | None = getattr(os, "sched_getaffinity", None)
-    return len(getter(0)) if getter else (os.cpu_count() or 1)
+    """The cores this process may use (:func:`pih.threads.parallel_workers`)."""
+    from pih.threads import parallel_workers
+
+    return parallel_workers()

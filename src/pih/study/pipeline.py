@@ -18,7 +18,6 @@ dropped.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -93,7 +92,9 @@ def reproduce(settings: StudySettings, options: Options) -> StudyRun:
     root = Path(options.root).resolve()
     selection = check_selection(options.selection)
     check_executor(options.executor, options.address)
-    workers = options.workers or os.cpu_count() or 1
+    from pih.threads import parallel_workers
+
+    workers = parallel_workers(options.workers)
     _prepare_root(root, options.force)
     store = Store(root)
     with store.lock("study", blocking=False) as free:

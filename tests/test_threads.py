@@ -1,0 +1,67 @@
+"""The thread policy: every thread count of the project comes from pih.threads."""
+
+from __future__ import annotations
+
+import ast
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+import pih.threads as threads
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "pih"
+
+
+def test_the_policy_values() -> None:
+    assert threads.SMALL_NETWORK_THREADS == 1
+    assert threads.training_threads(finetune=False) == 1 and threads.training_threads(finetune=True) is None
+    assert threads.task_cores(exclusive=True, workers=3) == 3 and threads.task_cores(exclusive=False, workers=3) == 1
+    assert threads.parallel_workers(5) == 5
+
+
+def test_defaults_follow_the_cores_this_process_may_use(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(threads, "available_cores", lambda: 7)
+    assert threads.parallel_workers() == 7 and threads.parallel_workers(None) == 7
+    assert threads.deployment_threads() == 7
+    from pih.data.workers import default_workers
+    from pih.export import deployment_threads
+
+    assert default_workers() == 7 and deployment_threads() == 7
+
+
+def test_limit_threads_sets_torch_and_the_pools_started_later(monkeypatch: pytest.MonkeyPatch) -> None:
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    saved = torch.get_num_threads()
+    try:
+        threads.limit_threads(1)
+        assert torch.get_num_threads() == 1 and os.environ["OMP_NUM_THREADS"] == "1"
+    finally:
+        torch.set_num_threads(saved)
+
+
+def _calls(tree: ast.AST, names: set[str]) -> list[str]:
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", "")
+            if name in names:
+                found.append(name)
+    return found
+
+
+def test_no_module_but_pih_threads_sets_a_thread_count_or_counts_cores_for_work() -> None:
+    """torch.set_num_threads and os.cpu_count / sched_getaffinity appear in pih.threads only
+    (provenance and doctor report the machine's core count: that is not a thread policy)."""
+    allowed = {SRC / "threads.py", SRC / "provenance.py", SRC / "commands" / "doctor.py"}
+    offenders = {}
+    for path in SRC.rglob("*.py"):
+        if path in allowed:
+            continue
+        calls = _calls(ast.parse(path.read_text()), {"set_num_threads", "cpu_count", "sched_getaffinity"})
+        if calls:
+            offenders[str(path.relative_to(SRC))] = calls
+    assert offenders == {}
