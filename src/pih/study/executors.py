@@ -30,6 +30,7 @@ from typing import Any, Callable, Protocol
 
 from pih.errors import PihError
 from pih.study.tasks import Plan, TaskRun, execute, task_run
+from pih.threads import SMALL_NETWORK_THREADS, limit_threads, task_cores
 
 EXECUTORS = ("local", "ray")
 
@@ -67,7 +68,7 @@ def run_plan(root: Path, plan: Plan, backend: Backend, workers: int, force: bool
     while (pending and failure is None) or running:
         if failure is None:
             for name in _startable(plan, pending, finished, running, workers):
-                cores = workers if graph.tasks[name].exclusive else 1
+                cores = task_cores(graph.tasks[name].exclusive, workers)
                 running[backend.submit(task_run(root, plan, name, cores, force))] = name
                 pending.remove(name)
                 progress.started(name)
@@ -129,9 +130,7 @@ def _init_local_worker(parent: int) -> None:
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    from pih.evaluate import limit_threads
-
-    limit_threads(1)
+    limit_threads(SMALL_NETWORK_THREADS)
 
 
 class LocalExecutor:

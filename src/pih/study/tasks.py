@@ -392,7 +392,7 @@ def kind(name: str) -> Callable[[Callable[[Context], dict]], Callable[[Context],
 def execute(run: TaskRun) -> dict:
     """Run one task unless it is already done; returns its done marker. Safe to call from any
     process (local pool, Ray): concurrent calls for one task serialise on its lock."""
-    from pih.evaluate import limit_threads
+    from pih.threads import limit_threads
 
     store, task = Store(run.root), run.task
     with store.lock(task.name):
