@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 
+import numpy as np
 import pytest
 
 from pih.envs.outcomes import OUTCOMES
@@ -181,3 +182,34 @@ def test_evals_give_paired_outcomes_by_training_seed_in_episode_order() -> None:
     assert sorted(out) == [0, 2]
     assert out[2].tolist() == [1.0, 0.0, 0.0] and out[0].tolist() == [1.0, 1.0, 0.0]
     assert evals.outcomes("1.4", "fixed") == {}
+
+
+def _traced_record(outcome: str, steps: int, force_peak: float, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    t = steps + 1
+    trace = {"contact_force": np.linspace(0, force_peak, t).tolist(), "lateral_error": np.linspace(5, 0.3, t).tolist(),
+             "ft": rng.normal(0, [0.4, 0.4, 1.4, 0.02, 0.02, 0.001], (t, 6)).tolist(), "contact": [1] * t,
+             "depth": [0.0] * t, "tip": np.zeros((t, 3)).tolist(), "setpoint": np.zeros((t, 3)).tolist()}
+    episode = {"episode": 0, "outcome": outcome, "paper_outcome": "touch", "protective_stop": outcome == "force_abort",
+               "trace": trace}
+    return {"episodes": [episode], "summary": {}}
+
+
+def test_failure_figures_draw_the_traces_and_the_training_range(tmp_path) -> None:
+    import matplotlib.image as mpimg
+
+    evals = report.Evals()
+    for nid in ("1.4", "2.4", "3.7"):
+        evals.add(nid, "random", _traced_record("force_abort", 30, 55.0, 1), seed=0)
+    evals.add("1.2", "fixed", _traced_record("touch", 150, 8.0, 2), seed=0)
+    evals.add("expert", "random", _traced_record("full", 28, 3.0, 3), seed=0)
+    assert report.has_traces(evals) and not report.has_traces(report.Evals())
+    traces = report.figure_failure_traces(evals, tmp_path / "traces.png")
+    ft = report.figure_ft_range(evals, None, tmp_path / "ft.png")
+    for path, min_width in ((traces, 1500), (ft, 1200)):
+        image = mpimg.imread(path)
+        assert image.shape[1] >= min_width and image.shape[2] in (3, 4)
+        colours = np.unique((image[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+        assert len(colours) > 50  # drawn, not blank
+    seen = report._closed_loop_ft(evals)
+    assert seen.shape == (3 * 31 + 151, 6)  # every reading of the F/T-fed rows' traces (1.2, 1.4, 2.4, 3.7)

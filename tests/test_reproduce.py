@@ -191,6 +191,31 @@ def test_results_and_evaluations_record_settings_seeds_versions_and_commit(study
     for run in sorted((root / "runs").iterdir()):
         config = json.loads((run / "config.json").read_text())
         assert "seed" in config["train_config"] and {k: config["provenance"].get(k) for k in want} == want, run.name
+    timing = json.loads((root / "results.json").read_text())["timing"]
+    by_kind = timing["by_kind"]  # where the time went, summed from the tasks' own durations
+    assert set(by_kind) == {"collect", "features", "train", "eval"}  # smoke: random encoder, no pretrain
+    assert sum(k["tasks"] for k in by_kind.values()) == len(timing["tasks"])
+    assert sum(k["seconds"] for k in by_kind.values()) == pytest.approx(sum(timing["tasks"].values()), abs=1e-2)
+
+
+def test_the_table_counts_the_evaluation_records_it_summarises(study) -> None:
+    """Every row's percentages are its evaluation records' episodes counted, in our outcomes and
+    in the paper's grades, and the paired answers pair those same records."""
+    root, results = study
+    for row in results["rows"]:
+        if row["network_id"] == "expert":
+            continue
+        net = [n for n in results["networks"] if n.get("row_id", n["network_id"]) == row["network_id"]]
+        episodes = [e for n in net for e in n["evals"][row["protocol"]]["episodes"]]
+        ours = row["ours"]
+        assert ours["n"] == len(episodes), row["network_id"]
+        assert ours["counts"] == {o: sum(e["outcome"] == o for e in episodes) for o in ours["counts"]}
+        grades = ours["paper_grades"]["counts"]
+        assert grades == {g: sum(e["paper_outcome"] == g for e in episodes) for g in grades}
+        assert ours["protective_stop"]["count"] == sum(e["protective_stop"] for e in episodes)
+    table = (root / "table.md").read_text()
+    assert "## The paper's questions, paired" in table and results["answers"]
+    assert {a["verdict"] for a in results["answers"]} <= {"supported", "contradicted", "undecided"}
 
 
 # ------------------------------------------------------------------ crash safety

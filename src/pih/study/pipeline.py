@@ -191,6 +191,21 @@ def test_losses(graph: Graph, markers: Mapping[str, dict]) -> dict[str, list[flo
     return out
 
 
+def time_by_kind(graph: Graph, markers: Mapping[str, dict]) -> dict[str, dict]:
+    """Where a study's task time went: per task kind (collect, pretrain, features, train, eval),
+    the number of finished tasks and the sum of their durations (s; tasks ran in parallel, so the
+    sums add to more than the wall time)."""
+    out: dict[str, dict] = {}
+    for name, task in graph.tasks.items():
+        seconds = (markers.get(name) or {}).get("duration_s")
+        if seconds is None:
+            continue
+        entry = out.setdefault(task.kind, {"tasks": 0, "seconds": 0.0})
+        entry["tasks"] += 1
+        entry["seconds"] = round(entry["seconds"] + float(seconds), 3)
+    return out
+
+
 def study_answers(evals: report.Evals, settings: StudySettings) -> list:
     """The paper's questions (paired) and, with confounder rows, the confounder comparisons."""
     from pih.study.presets import CONFOUNDER_CONTROLLERS
@@ -224,7 +239,7 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
         "keys": p.keys,
         "provenance": _provenance(),
         "timing": {**timing, "tasks": {n: m.get("duration_s") for n, m in markers.items() if m},
-                   "ran": list(p.todo), "cached": list(p.done)},
+                   "by_kind": time_by_kind(graph, markers), "ran": list(p.todo), "cached": list(p.done)},
     }
     write_json(root / "results.json", results)
     return rows
