@@ -35,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int,
                    help=f"seed of the initial weights and the shuffling (default: {DEFAULTS['seed']})")
     p.add_argument("--encoder-weights", metavar="WEIGHTS",
-                   help="ResNet18 weights: sim, imagenet, random or a .pth/.safetensors file "
+                   help="ResNet18 weights: sim, ssl, imagenet, random or a .pth/.safetensors file "
                         f"(default: {DEFAULTS['encoder_weights']})")
     p.add_argument("--eef", type=Path, metavar="DIR", help="run folder of a trained eef controller (needed for K > 1)")
     p.add_argument("--epochs", type=int,

@@ -9,6 +9,9 @@ Weights (``--encoder-weights``), resolved by :func:`resolve_encoder_weights`:
 
 - ``sim``: a ResNet18 pre-trained by this project on rendered wrist images
   (:func:`pih.policies.pretrain.ensure_sim_encoder`, seed 0, built and cached on first use).
+- ``ssl``: the same network pre-trained self-supervised (SimCLR) on the same kind of rendered
+  wrist images, with no label (:func:`pih.policies.pretrain_ssl.ensure_ssl_encoder`, seed 0, built
+  and cached on first use): the control for the supervision in ``sim``.
 - ``imagenet``: torchvision's ``IMAGENET1K_V1``, read from the torch hub cache only (never
   downloaded here).
 - ``random``: torchvision's default initialisation drawn with torch seed 0, then frozen.
@@ -50,7 +53,7 @@ ENCODER_ARCH = "resnet18-avgpool-imagenetnorm-v1"
 RANDOM_INIT_SEED = 0
 """Torch seed of the ``random`` weights: one fixed encoder, shared by every run (and its cache)."""
 
-WEIGHT_CHOICES = ("sim", "imagenet", "random")
+WEIGHT_CHOICES = ("sim", "ssl", "imagenet", "random")
 
 
 class ImageEncoder(nn.Module):
@@ -158,7 +161,7 @@ def imagenet_cache_path() -> Path:
 def resolve_encoder_weights(spec: str, progress: bool = True) -> EncoderWeights:
     """Turn an ``--encoder-weights`` value into :class:`EncoderWeights` (files must exist).
 
-    ``sim`` may build the project's pre-trained encoder on first use (minutes, cached after).
+    ``sim`` and ``ssl`` may build the project's pre-trained encoder on first use (minutes, cached after).
     Raises :class:`PihError` with a one-line fix when the weights are not available.
     """
     if spec == "random":
@@ -167,6 +170,8 @@ def resolve_encoder_weights(spec: str, progress: bool = True) -> EncoderWeights:
         return _imagenet_weights()
     if spec == "sim":
         return _sim_weights(progress)
+    if spec == "ssl":
+        return _ssl_weights(progress)
     path = Path(spec).expanduser()
     if not path.is_file():
         raise PihError(f"--encoder-weights {spec!r}: no such file; use one of {', '.join(WEIGHT_CHOICES)} "
@@ -195,6 +200,13 @@ def _sim_weights(progress: bool) -> EncoderWeights:
                        "use --encoder-weights imagenet, random or a weights file") from exc
     path = Path(ensure_sim_encoder(seed=0, progress=progress))
     return EncoderWeights("sim", f"sim-{file_sha256(path)[:16]}", path)
+
+
+def _ssl_weights(progress: bool) -> EncoderWeights:
+    from pih.policies.pretrain_ssl import ensure_ssl_encoder
+
+    path = Path(ensure_ssl_encoder(seed=0, progress=progress))
+    return EncoderWeights("ssl", f"ssl-{file_sha256(path)[:16]}", path)
 
 
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
