@@ -60,7 +60,7 @@ class StudySettings:
     failure and the first few successes by default, for the failure classes of the report."""
     confounders: bool = False
     """Add the confounder rows beyond the paper (:func:`pih.study.tasks.confounder_networks`)."""
-    confounder_encoders: tuple[str, ...] = ("random",)
+    confounder_encoders: tuple[str, ...] = ("random", "ssl")
     """Encoders of the confounder rows, beside the study's own."""
 
     def __post_init__(self) -> None:
