@@ -193,6 +193,111 @@ def test_content_hash_sees_values_not_bytes(demo_file: Path, tmp_path: Path) -> 
     assert content_hash(copy) != content_hash(demo_file)
 
 
+UNEDITABLE = {"/": {"pih_format", "format_version"}, "demo": {"num_samples"}}
+"""Attributes the reader validates, so a file with one of them edited does not open (and has no hash):
+the format marker and version, and a demo's length (checked against its arrays' shapes)."""
+
+
+def _edited(key: str, value: object) -> object:
+    """Another valid value of an attribute: a JSON attribute with one leaf changed, other text
+    with a suffix, a number plus one, an array with one element changed."""
+    if isinstance(value, (str, bytes)):
+        text = value.decode() if isinstance(value, bytes) else value
+        if key in ("env_config", "expert_config", "phase_names", "env_args"):
+            return json.dumps(_edit_leaf(json.loads(text)))
+        return {"fixed": "random", "full": "touch"}.get(text, text + "-edited")
+    if isinstance(value, np.ndarray):
+        edited = value.copy()
+        edited.flat[0] += 1e-6
+        return edited
+    return value + 1
+
+
+def _edit_leaf(value: object) -> object:
+    """``value`` (decoded JSON) with its first number scaled by 1.25 (a string: suffixed)."""
+    if isinstance(value, dict):
+        key = next(k for k in value if _has_leaf(value[k]))
+        return {**value, key: _edit_leaf(value[key])}
+    if isinstance(value, list):
+        return [_edit_leaf(value[0]), *value[1:]]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{value}-edited"
+    return value * 1.25 if isinstance(value, float) else value + 1
+
+
+def _has_leaf(value: object) -> bool:
+    return not isinstance(value, (dict, list)) or any(_has_leaf(v) for v in (value.values() if isinstance(value, dict) else value))
+
+
+def _edited_array(array: np.ndarray) -> np.ndarray:
+    edited = array.copy()
+    if edited.dtype.kind == "S":
+        edited[0] = b"demo_5"  # a mask naming another demo (the one failed demo, in no mask)
+    elif edited.dtype.kind == "u":
+        edited.flat[0] = (int(edited.flat[0]) + 1) % 2
+    else:
+        edited.flat[0] += np.float32(1e-3)
+    return edited
+
+
+def test_content_hash_covers_every_array_and_every_content_attribute(tmp_path: Path) -> None:
+    """Every attribute in the file (root, /data, one demo and its groups, the masks) and every array
+    of that demo and the masks, edited one at a time, changes the hash, and restoring it restores
+    the hash; editing, adding or removing an attribute of the writing process's provenance does not.
+    A small file by the real writer (six 2-step demos, the last failed): the test hashes it 60 times."""
+    from pih.data.hdf5 import HASH_EXCLUDED_ATTRS
+
+    copy = tmp_path / "edited.hdf5"
+    outcomes = ["full"] * 5 + ["touch"]
+    attrs = root_attrs(7, len(outcomes), "fixed", EnvConfig(), {"k": 1})
+    write_demos(copy, ((i, synthetic_episode(i, o, steps=2)) for i, o in enumerate(outcomes)), attrs)
+    original = content_hash(copy)
+    with h5py.File(copy, "r") as f:
+        objects = ["/", "data", "data/demo_3", "data/demo_3/obs", "mask"]
+        attrs = [(o, k) for o in objects for k in f[o].attrs]
+        arrays = sorted(f"data/demo_3/{k}" for k in f["data/demo_3"] if isinstance(f[f"data/demo_3/{k}"], h5py.Dataset))
+        arrays += sorted(f"data/demo_3/obs/{k}" for k in f["data/demo_3/obs"]) + [f"mask/{s}" for s in SPLITS]
+        assert {k for o, k in attrs if o == "data/demo_3"} == set(f["data/demo_0"].attrs) >= {
+            "seed", "hole_position", "outcome", "peak_force", "num_samples"}
+        assert {"seed", "episodes", "hole", "env_config", "expert_config", "git_commit", "torch_version"} <= set(f.attrs)
+    excluded = [(o, k) for o, k in attrs if o == "/" and k in HASH_EXCLUDED_ATTRS]
+    assert {k for _, k in excluded} == {"pih_version", "mujoco_version", "torch_version", "git_commit"}
+    content = [(o, k) for o, k in attrs if (o, k) not in excluded
+               and k not in UNEDITABLE.get("demo" if o.startswith("data/demo") else o, ())]
+    assert sorted(content) == [("/", k) for k in ("env_config", "episodes", "expert_config", "hole", "phase_names",
+                                                  "seed")] + [("data", "env_args"), ("data", "total")] + [
+        ("data/demo_3", k) for k in ("hole_position", "outcome", "peak_force", "seed")]
+    assert len(arrays) == 10
+
+    def edit(where: str, key: str | None, value: object) -> str:
+        with h5py.File(copy, "a") as f:
+            if key is None:
+                f[where][...] = value
+            else:
+                f[where].attrs[key] = value
+        return content_hash(copy)
+
+    for where, key in content + excluded:
+        with h5py.File(copy, "r") as f:
+            value = f[where].attrs[key]
+        changed = edit(where, key, _edited(key, value))
+        assert (changed == original) == ((where, key) in excluded), (where, key)
+        assert edit(where, key, value) == original, (where, key)
+    for where in arrays:
+        with h5py.File(copy, "r") as f:
+            value = f[where][()]
+        assert edit(where, None, _edited_array(value)) != original, where
+        assert edit(where, None, value) == original, where
+    with h5py.File(copy, "a") as f:  # a new attribute is content unless it records provenance
+        f.attrs["created_at"] = "2026-12-14T15:12:00Z"
+        f.attrs["python"] = "3.11.7"
+        del f.attrs["git_commit"]
+    assert content_hash(copy) == original
+    with h5py.File(copy, "a") as f:
+        f["data/demo_3"].attrs["note"] = "kept"
+    assert content_hash(copy) != original
+
+
 def _copy_plain(obj: h5py.HLObject, dst: h5py.File, name: str) -> None:
     """Copy without compression, keeping group attributes."""
     if isinstance(obj, h5py.Dataset):

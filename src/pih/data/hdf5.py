@@ -20,7 +20,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Sequence
 
 import h5py
 import mujoco
@@ -336,22 +336,79 @@ def _first_line(exc: BaseException) -> str:
 
 
 # ---------------------------------------------------------------- content hash
-def content_hash(path: str | Path) -> str:
-    """SHA-256 over every dataset of a demonstration file: name, dtype, shape and values, in name order.
+HASH_EXCLUDED_ATTRS: frozenset[str] = frozenset({
+    "pih_version", "mujoco_version", "torch_version", "git_commit", "python", "machine", "created_at",
+})
+"""Root attributes :func:`content_hash` leaves out: the provenance of the writing process (package
+versions, source commit, interpreter, host, time of writing), which differs between two writes of
+the same content (another checkout, a resumed run on an upgraded install) without changing it."""
+_JSON_ATTRS = frozenset({"env_config", "expert_config", "phase_names", "env_args"})
+"""Attributes holding JSON text: hashed by their decoded value (key order and spacing do not count)."""
 
-    Two files with the same arrays hash equal whatever their compression, chunking, HDF5 layout or
-    attributes (timestamps, versions); used to check determinism and resume.
+
+def content_hash(path: str | Path) -> str:
+    """SHA-256 of a demonstration file's content: every dataset (path, dtype, shape, values) and
+    every attribute of every group and dataset (path, name, value), in path and name order.
+
+    Attributes are content: the root's ``seed``, ``episodes``, ``hole``, ``env_config``,
+    ``expert_config``, ``phase_names``, format; ``/data``'s ``total`` and ``env_args``; each demo's
+    ``seed``, ``hole_position``, ``outcome``, ``peak_force`` and ``num_samples``; any attribute a
+    later writer adds. Only :data:`HASH_EXCLUDED_ATTRS` at the root (``pih_version``,
+    ``mujoco_version``, ``torch_version``, ``git_commit``, ``python``, ``machine``,
+    ``created_at``) are left out. Values are hashed, not bytes: compression, chunking, HDF5 layout,
+    string storage (fixed or variable length) and the key order of JSON attributes do not count.
+    Two collections with the same settings hash equal at any worker count and after a resume;
+    used to check determinism and resume.
     """
     h = hashlib.sha256()
     with open_demos(path) as demos:
-        for name, dataset in _datasets(demos._f):
-            array = np.ascontiguousarray(dataset[()])
-            h.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
-            h.update(array.tobytes())
+        for name, obj in _objects(demos._f):
+            for key in sorted(obj.attrs):
+                if name == "/" and key in HASH_EXCLUDED_ATTRS:
+                    continue
+                _feed(h, f"@{name}|{key}".encode())
+                _feed(h, _attr_bytes(key, obj.attrs[key]))
+            if isinstance(obj, h5py.Dataset):
+                array = np.ascontiguousarray(obj[()])
+                _feed(h, f"{name}|{array.dtype.str}|{array.shape}".encode())
+                _feed(h, array.tobytes())
     return h.hexdigest()
 
 
-def _datasets(f: h5py.File) -> Iterator[tuple[str, h5py.Dataset]]:
-    found: list[tuple[str, h5py.Dataset]] = []
-    f.visititems(lambda name, obj: found.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
-    return iter(sorted(found, key=lambda item: item[0]))
+def _feed(h: Any, payload: bytes) -> None:
+    """Length-prefixed, so no two sequences of fields hash alike."""
+    h.update(f"{len(payload)}:".encode())
+    h.update(payload)
+
+
+def _attr_bytes(key: str, value: Any) -> bytes:
+    """A canonical encoding of an attribute value: text (JSON decoded and re-encoded sorted),
+    numbers by type and value, arrays by dtype, shape and bytes."""
+    if isinstance(value, (str, bytes)):
+        text = _text(value)
+        if key in _JSON_ATTRS:
+            try:
+                text = json.dumps(json.loads(text), sort_keys=True, separators=(",", ":"))
+            except ValueError:
+                pass
+        return b"s" + text.encode()
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "SUO":
+            return b"l" + json.dumps([_text(v) for v in value.ravel().tolist()]).encode()
+        array = np.ascontiguousarray(value)
+        return f"a{array.dtype.str}{array.shape}".encode() + array.tobytes()
+    item = value.item() if isinstance(value, np.generic) else value
+    if isinstance(item, bool):
+        return f"b{item}".encode()
+    if isinstance(item, int):
+        return f"i{item}".encode()
+    if isinstance(item, float):
+        return f"f{item.hex()}".encode()
+    return f"r{item!r}".encode()
+
+
+def _objects(f: h5py.File) -> list[tuple[str, h5py.HLObject]]:
+    """The root (as ``/``) and every group and dataset below it, in path order."""
+    found: list[tuple[str, h5py.HLObject]] = []
+    f.visititems(lambda name, obj: found.append((name, obj)))
+    return [("/", f), *sorted(found, key=lambda item: item[0])]
