@@ -48,11 +48,10 @@ def test_reference_is_complete(reference: Path) -> None:
         assert demos.attrs["episodes"] == EPISODES and demos.attrs["seed"] == 3 and demos.attrs["hole"] == "fixed"
         assert len(demos.demos) == EPISODES
         full = [n for n in demos.demos if demos.outcome(n) == "full"]
-        assert len(full) >= EPISODES - 1, "the expert succeeds"
+        assert full == demos.demos, "seed 3: the expert fully inserts in all 12 episodes"
         masks = [demos.split(s) for s in SPLITS]
         assert sorted(sum(masks, []), key=lambda n: int(n[5:])) == full
-        assert [len(m) for m in masks] == [round(0.6 * len(full)), round(0.2 * len(full)),
-                                           len(full) - round(0.6 * len(full)) - round(0.2 * len(full))]
+        assert [len(m) for m in masks] == [7, 2, 3]  # 60/20/20 of 12, rounded
 
 
 def test_same_content_whatever_the_workers(reference: Path, tmp_path: Path) -> None:
@@ -167,7 +166,7 @@ def test_force_replaces_output_and_partial_run(reference: Path, tmp_path: Path) 
 def test_failed_episodes_are_stored_but_not_in_masks(tmp_path: Path) -> None:
     pressing = ExpertConfig(press_depth=0.02)  # the servo pushes ~100 N into the platform: protective stop
     summary = collect(tmp_path / "abort.hdf5", 3, workers=1, expert_config=pressing, progress=False)
-    assert summary.outcomes["force_abort"] >= 1 and sum(summary.outcomes.values()) == 3
+    assert summary.outcomes == {"full": 0, "partial": 0, "touch": 0, "force_abort": 3, "no_contact": 0}
     with open_demos(summary.out) as demos:
         outcomes = {n: demos.outcome(n) for n in demos.demos}
         assert len(outcomes) == 3 and sorted(outcomes.values()) == sorted(

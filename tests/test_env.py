@@ -239,8 +239,8 @@ def test_depth_is_zero_off_the_hole_and_peak_force_is_the_largest_so_far(env: Pe
         peaks.append(info["peak_force"])
         if terminated:
             break
-    assert info["outcome"] == "force_abort" or peaks[-1] > 0
-    assert peaks == sorted(peaks) and peaks[-1] > 10.0
+    assert info["outcome"] == "touch"  # 14 steps: the set-point 8 mm below the surface, under the stop
+    assert peaks == sorted(peaks) and peaks[-1] == pytest.approx(5000.0 * 0.008, abs=0.5)  # kp * depth
 
 
 @pytest.mark.parametrize("friction", [0.3, 1.0])

@@ -295,7 +295,8 @@ def test_failures_mode_keeps_every_failure_and_the_first_successes() -> None:
     record = evaluate(_FunctionSource(align_or_push), settings)
     failed = [e for e in record["episodes"] if e["outcome"] != "full"]
     full = [e for e in record["episodes"] if e["outcome"] == "full"]
-    assert failed and all("trace" in e for e in failed) and len(full) > TRACE_SUCCESSES
+    assert len(failed) == 6 and len(full) == 6 > TRACE_SUCCESSES  # what seed 0's 12 starts give
+    assert all("trace" in e for e in failed)
     assert [("trace" in e) for e in full] == [i < TRACE_SUCCESSES for i in range(len(full))]
 
 

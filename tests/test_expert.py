@@ -1,4 +1,4 @@
-"""The scripted expert: success floor with the hole randomised, phase order, how it moves."""
+"""The scripted expert: what it achieves with the hole randomised (seeds 0 to 49), phase order, how it moves."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def episodes() -> list[tuple[str, list[dict]]]:
 
 def test_expert_inserts_fully_with_the_hole_randomised(episodes: list) -> None:
     outcomes = Counter(outcome for outcome, _ in episodes)
-    assert outcomes["full"] >= 48, outcomes  # the issue asks >= 99 % over 1000; a floor on 50
+    assert outcomes == {"full": EPISODES}, outcomes  # fixed seeds, fixed outcomes: all 50 insert (200 of 200 measured)
 
 
 def test_phases_go_approach_align_insert_and_never_back(episodes: list) -> None:
