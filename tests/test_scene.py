@@ -2,7 +2,8 @@
 
 The clearance tests push the peg down through the environment, as a policy would, at the fastest
 and at a slow set-point speed: a peg whose axis is within half the clearance of the hole's goes in
-to full depth, one further off stays on the rim with a finite force.
+to full depth, one further off stays on the rim with a finite force; a bisection locates the
+offset where it stops entering (the README's measured thresholds) to a micrometre.
 """
 
 from __future__ import annotations
@@ -251,6 +252,45 @@ def test_peg_beyond_half_the_clearance_stays_on_the_rim(env: PegInHoleEnv, offse
         assert outcome == "force_abort", (offset, angle, outcome)  # pressed until the protective stop
         assert depth < 1e-4 and lowest > -1e-4, (offset, angle, depth, lowest)
         assert limit < force < limit + 30.0  # finite: the servo's stiffness, not an explosion
+
+
+THRESHOLDS = [  # (clearance, speed m per step, offset where the peg stops entering, m), mujoco 4.0.1
+    (0.0007, 0.0007, 0.35385e-3),  # slow approach, 14 mm/s (nominal: half the clearance, 0.35 mm)
+    (0.0007, 0.002, 0.40324e-3),  # the fastest allowed approach, 40 mm/s: it enters 50 um further off axis
+    (0.0014, 0.0007, 0.70376e-3),
+    (0.0014, 0.002, 0.75066e-3),
+]
+"""Measured by bisection to 0.01 um along a face normal (angle 0); the README quotes them."""
+THRESHOLD_TOLERANCE = 2e-6
+"""How far (m) the located threshold may drift before the test fails: two bisection widths."""
+
+
+def _entry_threshold(env: PegInHoleEnv, speed: float, steps: int = 7) -> float:
+    """Bisect the lateral offset (m, along a face normal) between one that enters to full depth and
+    one that is blocked, starting from [half the clearance - 50 um, + 100 um]; ``steps`` halvings
+    leave a bracket of 150 / 2^steps um (1.2 um at 7); returns its middle."""
+    half = env.config.scene.clearance / 2
+    lo, hi = half - 5e-5, half + 1e-4
+    assert _push_down(env, lo, 0.0, speed)[0] == "full" and _push_down(env, hi, 0.0, speed)[0] == "force_abort"
+    for _ in range(steps):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if _push_down(env, mid, 0.0, speed)[0] == "full" else (lo, mid)
+    return (lo + hi) / 2
+
+
+@pytest.mark.parametrize(("clearance", "speed", "threshold"), THRESHOLDS,
+                         ids=["0.7mm-slow", "0.7mm-fastest", "1.4mm-slow", "1.4mm-fastest"])
+def test_entry_threshold_is_the_measured_one(env: PegInHoleEnv, clearance: float, speed: float,
+                                             threshold: float) -> None:
+    """The offset where a peg stops going in, located to about a micrometre: drift in the contact
+    model (solref, the wall's prisms, MuJoCo's solver) moves it."""
+    if clearance != env.config.scene.clearance:
+        env = PegInHoleEnv(EnvConfig(scene=SceneConfig(clearance=clearance), observe_image=False))
+    try:
+        assert _entry_threshold(env, speed) == pytest.approx(threshold, abs=THRESHOLD_TOLERANCE)
+    finally:
+        if clearance != SceneConfig().clearance:
+            env.close()
 
 
 def test_threshold_moves_with_the_clearance() -> None:
