@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -62,6 +63,14 @@ def _drop_runs(root: Path) -> None:
     shutil.rmtree(root / "runs", ignore_errors=True)
 
 
+def _markers(root: Path) -> dict[str, dict]:
+    """Every task's done marker by file name."""
+    markers = {p.name: json.loads(p.read_text()) for p in sorted((root / ".tasks").glob("*.json"))
+               if not p.name.endswith(".started.json")}
+    assert markers, f"no done markers under {root}"
+    return markers
+
+
 # ------------------------------------------------------------------ the complete study
 def test_smoke_writes_a_complete_table(study) -> None:
     root, _ = study
@@ -107,6 +116,18 @@ def test_a_run_folder_is_loadable_by_pih_eval_and_reproduces_its_row(study, tmp_
                     "--hole", "random", "--workers", "1", "--json", str(out), "--no-progress"], check=True, timeout=300)
     again = json.loads(out.read_text())
     assert again["episodes"] == stored["episodes"] and again["summary"] == stored["summary"]
+
+
+def test_every_task_ran_in_a_local_worker_process(study) -> None:
+    """The done markers name the executor and the node: this host and the pids of the 2 workers."""
+    import socket
+
+    root, _ = study
+    markers = _markers(root)
+    assert len(markers) == 62 and {m["executor"] for m in markers.values()} == {"local"}
+    hosts, pids = zip(*(m["node"].rsplit("/", 1) for m in markers.values()))
+    assert set(hosts) == {socket.gethostname()}
+    assert len(set(pids)) == 2 and str(os.getpid()) not in pids, "--workers 2: two spawned processes"
 
 
 # ------------------------------------------------------------------ the cache
@@ -242,6 +263,10 @@ def test_ray_executor_gives_the_same_results(study, tmp_path: Path) -> None:
     _, results = study
     root = tmp_path / "ray"
     _reproduce(root, "--executor", "ray", "--networks", "2.4,1.3")
+    markers = _markers(root)  # every task ran as a Ray task: named so by the executor, on a Ray node
+    assert {m["executor"] for m in markers.values()} == {"ray"}, {n: m["executor"] for n, m in markers.items()}
+    nodes = {m["node"].rsplit("/", 1)[0] for m in markers.values()}
+    assert len(nodes) == 1 and re.fullmatch(r"ray:[0-9a-f]{56}", nodes.pop()), nodes
     ray = _results(root)
     local = {n["network_id"]: n for n in results["networks"]}
     for net in ray["networks"]:

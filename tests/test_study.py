@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -161,6 +163,7 @@ def test_run_plan_respects_deps_and_exclusive_tasks(tmp_path: Path, counting_kin
     marker = json.loads((tmp_path / ".tasks/d.json").read_text())
     assert marker["key"] == p.keys["d"] and marker["deps"] == {"b": p.keys["b"], "c": p.keys["c"]}
     assert marker["result"] == {"value": 4} and not (tmp_path / ".tasks/d.started.json").exists()
+    assert (marker["executor"], marker["node"]) == ("inline", f"{socket.gethostname()}/{os.getpid()}")
 
 
 def test_finished_tasks_are_skipped_and_a_change_reruns_only_downstream(tmp_path: Path, counting_kind) -> None:

@@ -1,7 +1,8 @@
 """Run a :class:`~pih.study.tasks.Plan`: a local process pool (default) or a Ray cluster.
 
 Both executors run the same function, :func:`pih.study.tasks.execute`, on the same
-:class:`~pih.study.tasks.TaskRun` values, and the scheduling is shared (:func:`run_plan`): a task
+:class:`~pih.study.tasks.TaskRun` values (named with the executor, which each task's done marker
+records with the node that ran it: ``executor``, ``node``), and the scheduling is shared (:func:`run_plan`): a task
 starts once its deps are done; an *exclusive* task (collection, pre-training, features: they use
 every core) starts when nothing else runs and nothing else starts beside it; other tasks (a
 training, an evaluation) take one core each, ``workers`` at a time. Every task sets its own
@@ -24,7 +25,7 @@ import os
 import signal
 import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -145,7 +146,7 @@ class LocalExecutor:
                                          initializer=_init_local_worker, initargs=(os.getpid(),))
 
     def submit(self, run: TaskRun) -> Future:
-        return self._pool.submit(execute, run)
+        return self._pool.submit(execute, replace(run, executor="local"))
 
     def wait_any(self, handles: list[Future]) -> list[tuple[Future, dict | None, BaseException | None]]:
         done, _ = wait(handles, return_when=FIRST_COMPLETED)
@@ -187,7 +188,7 @@ class RayExecutor:
         self._remote = ray.remote(max_retries=0)(execute)
 
     def submit(self, run: TaskRun) -> Any:
-        return self._remote.options(num_cpus=run.cores).remote(run)
+        return self._remote.options(num_cpus=run.cores).remote(replace(run, executor="ray"))
 
     def wait_any(self, handles: list[Any]) -> list[tuple[Any, dict | None, BaseException | None]]:
         done, _ = self._ray.wait(handles, num_returns=1)

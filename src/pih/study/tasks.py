@@ -27,6 +27,8 @@ import hashlib
 import json
 import os
 import shutil
+import socket
+import sys
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -300,6 +302,9 @@ class TaskRun:
     """Absolute output path of every dep (the cache file's path for cache tasks)."""
     cores: int = 1
     force: bool = False
+    executor: str = "inline"
+    """The executor that submitted the run (``local``, ``ray``; ``inline`` when called directly);
+    the done marker records it beside the node that ran the task."""
 
 
 @dataclass(frozen=True)
@@ -357,11 +362,24 @@ def execute(run: TaskRun) -> dict:
         marker = {"task": task.name, "kind": task.kind, "key": run.key, "params": dict(task.params),
                   "deps": dict(run.dep_keys), "output": task.output, "result": result,
                   "git_commit": git_commit(), "finished_at": _now(),
-                  "duration_s": round(time.perf_counter() - start, 3)}
+                  "duration_s": round(time.perf_counter() - start, 3),
+                  "executor": run.executor, "node": _node()}
         write_json(store.marker(task.name), marker)
         store.started(task.name).unlink(missing_ok=True)
         store.log("done", task.name, run.key, duration_s=marker["duration_s"])
         return marker
+
+
+def _node() -> str:
+    """Where this process runs, found from the process itself (not from what the executor says):
+    ``ray:<node id>/<pid>`` inside a Ray task (Ray's runtime context has a task id only in a worker
+    Ray started), else ``<hostname>/<pid>``. Ray is never imported or started here."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        context = ray.get_runtime_context()
+        if context.get_task_id() is not None:
+            return f"ray:{context.get_node_id()}/{os.getpid()}"
+    return f"{socket.gethostname()}/{os.getpid()}"
 
 
 # ---------------------------------------------------------------------------------------- kinds
