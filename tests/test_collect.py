@@ -201,6 +201,32 @@ def test_cli_collects_and_prints_a_summary(tmp_path: Path, capsys: pytest.Captur
         assert len(f["data"]) == 3
 
 
+def test_cli_collects_with_the_hole_randomised(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``pih collect --hole random`` to completion: a valid file whose episodes each have their own
+    hole over the 200 mm workspace, the start 20 mm above it, and every outcome recorded."""
+    import numpy as np
+
+    out = tmp_path / "random.hdf5"
+    assert main(["collect", "--episodes", "4", "--hole", "random", "--seed", "2", "--out", str(out), "--workers", "1",
+                 "--no-progress"]) == 0
+    assert capsys.readouterr().out.startswith("4 episodes (full 4)")
+    with open_demos(out) as demos:
+        assert demos.attrs["hole"] == "random" and demos.attrs["episodes"] == 4 and len(demos.demos) == 4
+        episodes = [demos.episode(n) for n in demos.demos]
+        assert sorted(n for s in SPLITS for n in demos.split(s)) == sorted(demos.demos)
+    cfg = EnvConfig()
+    holes = np.array([e.hole_position for e in episodes])
+    assert len({tuple(h) for h in holes}) == 4, "each episode has its own hole"
+    offsets = holes[:, :2] - cfg.scene.train_hole_xy
+    assert np.abs(offsets).max() <= cfg.hole_workspace_half and np.abs(offsets).max() > 0.02
+    np.testing.assert_array_equal(holes[:, 2], cfg.scene.platform_height)
+    for e in episodes:
+        assert e.outcome == "full" and np.isfinite(e.peak_force) and 0 < e.peak_force < 50.0
+        start = e.ee[0].astype(float) - e.hole_position
+        assert np.abs(start[:2]).max() <= cfg.start_half_size and start[2] == pytest.approx(cfg.start_height, abs=1e-3)
+        assert np.abs(e.ee[-1][:2] - e.hole_position[:2]).max() < 0.001, "it ends in its own hole"
+
+
 @pytest.mark.parametrize("kind", sorted(BAD))
 @pytest.mark.parametrize("flag", [[], ["--resume"]])
 def test_cli_refuses_bad_existing_file_in_one_line(kind: str, flag: list[str], reference: Path, tmp_path: Path,

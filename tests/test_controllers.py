@@ -42,9 +42,8 @@ def test_registry_holds_the_paper_table() -> None:
 
 
 def test_wrong_name_lists_the_valid_ones() -> None:
-    with pytest.raises(PihError) as err:
+    with pytest.raises(PihError, match=r"unknown controller 'resnet\+foo'") as err:
         get_controller("resnet+foo")
-    assert "unknown controller 'resnet+foo'" in str(err.value)
     assert all(name in str(err.value) for name in PAPER)
 
 
@@ -173,7 +172,7 @@ def test_imagenet_weights_come_from_the_hub_cache(tmp_path: Path, monkeypatch: p
 
 def test_controller_net_requires_encoder_exactly_for_image_controllers(encoder: encoders.ImageEncoder) -> None:
     spec = get_controller("eef")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="an image encoder is needed exactly when the controller sees the image"):
         PolicyModule(spec, encoder, ControllerNet(spec))
 
 

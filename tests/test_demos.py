@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -342,9 +343,9 @@ def test_bad_file_gives_one_line_and_is_not_modified(kind: str, demo_file: Path,
     path = make_bad(kind, demo_file, tmp_path)
     before = (path.read_bytes(), path.stat().st_mtime_ns)
     for call in (lambda: open_demos(path), lambda: load_split(path, "train"), lambda: content_hash(path)):
-        with pytest.raises(PihError) as err:
+        with pytest.raises(PihError, match=re.escape(BAD[kind])) as err:
             call()
-        assert BAD[kind] in str(err.value) and "\n" not in str(err.value)
+        assert "\n" not in str(err.value)
     assert (path.read_bytes(), path.stat().st_mtime_ns) == before
 
 

@@ -130,8 +130,10 @@ def test_wrongly_shaped_actions_raise() -> None:
 def test_invalid_settings_are_pih_errors() -> None:
     from pih.errors import PihError
 
-    for kw in ({"episodes": 0}, {"batch": 0}, {"hole": "moon"}, {"max_steps": 0}):
-        with pytest.raises(PihError):
+    for kw, message in (({"episodes": 0}, "episodes must be >= 1, got 0"), ({"batch": 0}, "batch must be >= 1, got 0"),
+                        ({"hole": "moon"}, "hole 'moon'; use fixed, random"),
+                        ({"max_steps": 0}, "max_steps must be >= 1, got 0")):
+        with pytest.raises(PihError, match=f"invalid eval setting: {message}"):
             EvalSettings(**kw)
 
 
@@ -144,6 +146,35 @@ def test_video_has_the_outside_and_wrist_views(tmp_path: Path) -> None:
     frames = iio.imread(video, index=None)
     assert frames.shape[0] == 4 and frames.shape[2] == 2 * frames.shape[1]  # outside | wrist, per step
     assert frames[0].std() > 0
+
+
+def test_cli_writes_one_video_per_episode(tmp_path: Path, capsys) -> None:
+    """``pih eval --video``: a file per episode named by its outcome, one frame per observation,
+    the outside view beside the wrist view (60x60 scaled 4x): the episode's own first image."""
+    import imageio.v3 as iio
+
+    from pih.envs.peg_in_hole import EnvConfig, PegInHoleEnv
+    from pih.evaluate import video_format
+
+    videos, out = tmp_path / "videos", tmp_path / "eval.json"
+    assert main(["eval", "--expert", "--episodes", "2", "--hole", "random", "--seed", "5", "--max-steps", "4",
+                 "--workers", "1", "--video", str(videos), "--json", str(out), "--no-progress"]) == 0
+    assert f"videos in {videos}" in capsys.readouterr().err
+    record = json.loads(out.read_text())
+    names = sorted(p.name for p in videos.iterdir())
+    assert names == [f"episode_{e['episode']:03d}_{e['outcome']}.{video_format()}" for e in record["episodes"]]
+    env = PegInHoleEnv(EnvConfig())
+    try:
+        for episode, name in zip(record["episodes"], names):
+            frames = iio.imread(videos / name, index=None)
+            assert frames.shape == (episode["steps"] + 1, 240, 480, 3) and frames.dtype == np.uint8
+            assert not np.array_equal(frames[0], frames[-1]), "the peg moves"
+            obs, _ = env.reset(seed=episode["seed"], options={"hole": "random"})
+            wrist = np.repeat(np.repeat(obs["image"], 4, axis=0), 4, axis=1).astype(int)
+            assert np.abs(frames[0][:, 240:].astype(int) - wrist).mean() < 4, "the wrist half is the episode's view"
+            assert frames[0][:, :240].std() > 10, "the outside view is not blank"
+    finally:
+        env.close()
 
 
 # ------------------------------------------------------------------ real checkpoints

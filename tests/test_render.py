@@ -126,7 +126,7 @@ def test_renderer_failure_becomes_rendering_unavailable_naming_the_package(monke
         raise RuntimeError("eglInitialize failed\nmore detail")
 
     monkeypatch.setattr(mujoco, "Renderer", broken)
-    with pytest.raises(RenderingUnavailable) as caught:
+    with pytest.raises(RenderingUnavailable, match="eglInitialize failed") as caught:
         PegInHoleEnv(EnvConfig()).reset(seed=0)
     message = str(caught.value)
     assert isinstance(caught.value, PihError) and "\n" not in message

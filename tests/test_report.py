@@ -7,6 +7,7 @@ import io
 
 import pytest
 
+from figure_check import assert_figure
 from pih.envs.outcomes import OUTCOMES
 from pih.study import report
 from pih.study.paper_table import CONTROLLER_ORDER, TABLE2, network_id, paper_row
@@ -34,7 +35,7 @@ def test_wilson_interval_is_symmetric_and_bounded() -> None:
     lo2, hi2 = report.wilson_interval(17, 20)
     assert lo == pytest.approx(1 - hi2) and hi == pytest.approx(1 - lo2)
     assert report.wilson_interval(0, 0) == (0.0, 1.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"successes must be in \[0, n\], got 5 of 4"):
         report.wilson_interval(5, 4)
 
 
@@ -127,7 +128,7 @@ def test_comparisons_pool_the_paper_questions() -> None:
     assert gi.ours.counts["full"] == 12 and gi.paper_full is None
 
 
-def test_figures_are_png(tmp_path) -> None:
+def test_figures_are_drawn(tmp_path) -> None:
     rows = report.build_rows(_evals())
     path = report.figure_success(rows, tmp_path / "f" / "success.png")
     episode = {"ee": [[0.415, 0.015, 0.05], [0.41, 0.01, 0.04], [0.4, 0.0, 0.02]], "hole_position": [0.4, 0.0, 0.03],
@@ -137,6 +138,8 @@ def test_figures_are_png(tmp_path) -> None:
     run.mkdir()
     (run / "metrics.csv").write_text("epoch,train_loss,valid_loss,seconds\n1,2.0,3.0,0.1\n2,1.0,1.5,0.1\n")
     loss = report.figure_loss_curves({"1.1": ("resnet", 1, run), "eef": ("eef", 1, run)}, tmp_path / "l.png")
-    for p in (path, traj, loss):
-        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # sizes: inches x 110 dpi; coloured pixels: about half of what these rows draw (bars fill 20 % of
+    # the success figure, its legend alone 0.2 %; the trajectories 3300 px, without the top view 2100)
+    for p, size, data in ((path, (1320, 462), 60_000), (traj, (1100, 462), 2_500), (loss, (1430, 440), 200)):
+        assert_figure(p, size, min_data_pixels=data)
     assert report.read_metrics(run)[1] == {"epoch": 2.0, "train_loss": 1.0, "valid_loss": 1.5, "seconds": 0.1}

@@ -21,6 +21,7 @@ from typing import Iterator
 
 import pytest
 
+from figure_check import assert_figure
 from pih.study.paper_table import TABLE2
 
 PIH = [sys.executable, "-m", "pih.cli"]
@@ -95,8 +96,9 @@ def test_smoke_writes_runs_evaluations_and_figures(study) -> None:
     for paper in TABLE2:
         assert (root / "runs" / f"{paper.network_id}_{paper.controller}" / "model.safetensors").is_file()
     assert (root / "runs" / "eef" / "model.safetensors").is_file()
-    for name in ("success_by_controller", "trajectories", "loss_curves"):
-        assert (root / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+    for name, size in (("success_by_controller", (1320, 462)), ("trajectories", (1100, 462)),
+                       ("loss_curves", (1430, 440))):
+        assert_figure(root / "figures" / f"{name}.png", size)
     nets = {n["network_id"]: n for n in results["networks"]}
     assert len(nets) == 22 and nets["2.4"]["run"] == "runs/2.4_resnet+ft"
     assert set(nets["1.2"]["evals"]) == {"fixed", "random"} and set(nets["1.1"]["evals"]) == {"random", "trajectory"}

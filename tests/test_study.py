@@ -84,7 +84,7 @@ def test_presets_and_overrides() -> None:
     assert resolve("smoke", seeds=3, episodes=5).seeds == 3
     with pytest.raises(PihError, match="unknown preset 'nope'; choose one of: smoke, quick, paper"):
         resolve("nope")
-    with pytest.raises(PihError):
+    with pytest.raises(PihError, match="invalid study setting: episodes must be >= 1"):
         resolve("smoke", episodes=0)
 
 
@@ -185,7 +185,7 @@ def test_a_rerun_invalidates_the_old_marker_before_touching_the_output(tmp_path:
     _run(tmp_path, _graph(v=1))
     FAIL.add("a")
     try:
-        with pytest.raises(PihError):
+        with pytest.raises(PihError, match="task a failed: boom"):
             _run(tmp_path, _graph(v=2))  # a's output is being replaced when it dies
     finally:
         FAIL.clear()

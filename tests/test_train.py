@@ -19,6 +19,7 @@ from pih.errors import PihError
 from pih.policies.losses import per_sample_loss, rollout, windows
 from pih.policies.policy import Policy
 from pih.train import TrainConfig, train
+from figure_check import assert_figure
 from test_train_data import write_demos
 
 FAST = dict(epochs=4, batch_size=32, patience=50, encoder_weights="random")
@@ -58,7 +59,7 @@ def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_p
     assert summary["valid_loss"] == pytest.approx(min(float(r["valid_loss"]) for r in rows), rel=1e-6)
     assert summary["best_epoch"] == 1 + int(np.argmin([float(r["valid_loss"]) for r in rows]))
     assert summary["test_loss"] > 0 and summary["samples"]["train"] > 0
-    assert (run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert_figure(run / "loss_curve.png", (600, 400))
     assert not (run / "state.safetensors").exists()
     assert not [p for p in run.iterdir() if p.name.startswith(".tmp")]
 
@@ -124,11 +125,11 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(demos: Path, e
         checkpoint(*args)
         done.append(1)
         if len(done) == 2:
-            raise KeyboardInterrupt
+            raise KeyboardInterrupt("after epoch 2")
 
     monkeypatch.setattr(train_mod, "_checkpoint_epoch", interrupt_after_two)
     cut = dataclasses.replace(cfg, out=tmp_path / "cut")
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt, match="after epoch 2"):
         train(cut, progress=False)
     monkeypatch.setattr(train_mod, "_checkpoint_epoch", checkpoint)
     assert (cut.out / "state.safetensors").exists() and not (cut.out / "model.safetensors").exists()
