@@ -1,8 +1,10 @@
-"""Shared test set-up: caches go to a per-session temporary folder, never the user's home."""
+"""Shared test set-up: caches go to a per-session temporary folder, never the user's home; one
+real collection serves every test about behaviour on real demonstrations."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +14,24 @@ import pih  # noqa: F401  (first: picks the headless GL backend before any test 
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
     os.environ["PIH_CACHE_DIR"] = str(tmp_path_factory.mktemp("pih-cache"))
+
+
+REAL_EPISODES = 10
+"""Episodes of :func:`real_demos`: masks 6/2/2, about 300 samples."""
+
+
+@pytest.fixture(scope="session")
+def real_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Real expert demonstrations, collected once per test session by ``pih collect``'s own code
+    (10 episodes, seed 0, hole fixed, all full insertions; about 60 ms an episode). Read-only:
+    a test that needs a changed file copies it (``shutil.copyfile``) first."""
+    from pih.data.demos import collect
+
+    path = tmp_path_factory.mktemp("real-demos") / "demos.hdf5"
+    summary = collect(path, REAL_EPISODES, seed=0, workers=1, progress=False)
+    assert summary.outcomes["full"] == REAL_EPISODES, summary.outcomes
+    path.chmod(0o444)
+    return path
 
 
 @pytest.fixture(scope="module")

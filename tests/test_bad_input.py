@@ -30,14 +30,14 @@ from safetensors.torch import load_file, save_file
 
 from pih.cli import main
 from test_demos import make_bad
-from test_train_data import write_demos
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_demos(tmp_path_factory.mktemp("bad-input-data") / "demos.hdf5", episodes=10)
+def demos(real_demos: Path) -> Path:
+    """The session's real expert demonstrations (tests/conftest.py); every bad file derives from it."""
+    return real_demos
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,6 @@ from safetensors.torch import load_file
 import pih.train as train_mod
 from pih.cli import main
 from pih.data import features
-from test_train_data import write_demos
 
 EPOCHS = 6
 CONTROLLER = "resnet+ft"
@@ -118,8 +117,9 @@ def _argv(demos: Path, out: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_demos(tmp_path_factory.mktemp("crash-train") / "demos.hdf5", episodes=10)
+def demos(real_demos: Path) -> Path:
+    """The session's real expert demonstrations (tests/conftest.py)."""
+    return real_demos
 
 
 @pytest.fixture(scope="module")

@@ -37,6 +37,8 @@ def episode(env) -> Episode:
 
 
 def synthetic_episode(index: int, outcome: str, steps: int = 5) -> Episode:
+    """A constructed episode of any outcome (the expert gives only ``full``): the format tests need
+    failed demos of every kind, kept out of the masks, and values they can recognise."""
     rng = np.random.default_rng(index)
     return Episode(
         image=rng.integers(0, 256, (steps, 60, 60, 3), dtype=np.uint8),
@@ -314,7 +316,7 @@ def make_bad(kind: str, good: Path, folder: Path) -> Path:
     if kind == "not_hdf5":
         path.write_text("episode,outcome\n0,full\n")
         return path
-    shutil.copy(good, path)
+    shutil.copyfile(good, path)  # not the mode: the session's real demos are read-only
     if kind == "truncated":
         os.truncate(path, path.stat().st_size * 2 // 3)
         return path

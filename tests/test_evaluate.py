@@ -19,15 +19,12 @@ from pih.evaluate import (
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny trained ``resnet+ft`` run (10 demos, 1 epoch, random frozen encoder)."""
-    from pih.data.demos import collect
+def checkpoint(real_demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny trained ``resnet+ft`` run (the session's 10 real demos, 1 epoch, random frozen encoder)."""
     from pih.train import TrainConfig, train
 
     root = tmp_path_factory.mktemp("ckpt")
-    data = root / "demos.hdf5"
-    collect(data, episodes=10, seed=0, workers=1, progress=False)
-    return train(TrainConfig(data=data, controller="resnet+ft", out=root / "run", encoder_weights="random",
+    return train(TrainConfig(data=real_demos, controller="resnet+ft", out=root / "run", encoder_weights="random",
                              epochs=1, batch_size=256), progress=False)
 
 

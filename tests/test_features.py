@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -12,15 +14,15 @@ from pih.data import features
 from pih.data.demos import load_split, open_demos
 from pih.errors import PihError
 from pih.policies.encoders import resolve_encoder_weights
-from test_train_data import write_demos
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_demos(tmp_path_factory.mktemp("features") / "demos.hdf5", episodes=5, steps=(3, 6))
+def demos(real_demos: Path) -> Path:
+    """The session's real expert demonstrations (tests/conftest.py)."""
+    return real_demos
 
 
 def test_features_are_the_encoders_output_per_demo(demos: Path) -> None:
@@ -58,7 +60,10 @@ def test_cache_key_follows_the_file_content_and_the_weights(demos: Path, tmp_pat
     from_file = resolve_encoder_weights(str(other_weights))
     fp = features.dataset_fingerprint(demos)
     assert features.feature_cache_path(fp, random) != features.feature_cache_path(fp, from_file)
-    other = write_demos(tmp_path / "other.hdf5", episodes=5, steps=(3, 6), seed=1)
+    other = tmp_path / "other.hdf5"  # the same file with one action changed by 1 um
+    shutil.copyfile(demos, other)
+    with h5py.File(other, "r+") as f:
+        f["data/demo_0/actions"][0, 0] += 1e-6
     assert features.dataset_fingerprint(other) != fp
 
 

@@ -22,7 +22,6 @@ import torch
 
 import pih
 from pih.provenance import git_commit, provenance, torch_version
-from test_train_data import write_demos
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -54,12 +53,11 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run(real_demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     from pih.train import TrainConfig, train
 
     root = tmp_path_factory.mktemp("prov-run")
-    data = write_demos(root / "demos.hdf5", episodes=10)
-    return train(TrainConfig(data=data, controller="eef", out=root / "eef", seed=3, epochs=2), progress=False)
+    return train(TrainConfig(data=real_demos, controller="eef", out=root / "eef", seed=3, epochs=2), progress=False)
 
 
 def test_git_commit_is_the_checkout_head_marked_dirty_when_changed() -> None:
@@ -177,13 +175,13 @@ def _flatten(value: Any) -> Iterator[tuple[str, Any]]:
             yield from _flatten(v)
 
 
-def test_feature_cache_records_weights_dataset_versions_and_commit(tmp_path: Path,
+def test_feature_cache_records_weights_dataset_versions_and_commit(real_demos: Path, tmp_path: Path,
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     from pih.data import features
     from pih.policies.encoders import resolve_encoder_weights
 
     monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path / "cache"))
-    data = write_demos(tmp_path / "demos.hdf5", episodes=5, steps=(3, 5))
+    data = real_demos
     weights = resolve_encoder_weights("random")
     fingerprint = features.dataset_fingerprint(data)
     features.image_features(data, weights, fingerprint=fingerprint, progress=False)

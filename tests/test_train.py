@@ -5,8 +5,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -20,7 +22,6 @@ from pih.policies.losses import per_sample_loss, rollout, windows
 from pih.policies.policy import Policy
 from pih.train import TrainConfig, train
 from figure_check import assert_figure
-from test_train_data import write_demos
 
 FAST = dict(epochs=4, batch_size=32, patience=50, encoder_weights="random")
 
@@ -29,8 +30,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_demos(tmp_path_factory.mktemp("train") / "demos.hdf5", episodes=10)
+def demos(real_demos: Path) -> Path:
+    """The session's real expert demonstrations (tests/conftest.py)."""
+    return real_demos
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +170,11 @@ def test_clear_errors(demos: Path, tmp_path: Path) -> None:
         train(_cfg(demos, tmp_path / "a", "resnet+foo"), progress=False)
     with pytest.raises(PihError, match="needs the EEf model"):
         train(_cfg(demos, tmp_path / "b", horizon=3), progress=False)
-    no_ft = write_demos(tmp_path / "no_ft.hdf5", episodes=5, drop="obs/ft")
+    no_ft = tmp_path / "no_ft.hdf5"
+    shutil.copyfile(demos, no_ft)
+    with h5py.File(no_ft, "r+") as f:
+        for name in f["data"]:
+            del f["data"][name]["obs/ft"]
     with pytest.raises(PihError, match="obs/ft"):
         train(_cfg(no_ft, tmp_path / "c", "resnet+ft"), progress=False)
     with pytest.raises(PihError, match="nowhere does not exist"):
