@@ -18,9 +18,10 @@ def assert_figure(path: Path, size: tuple[int, int], min_data_pixels: int = 100)
     image = imread(path)
     assert image.shape[:2] == (size[1], size[0]) and image.shape[2] in (3, 4), (path.name, image.shape)
     rgb = np.round(image[..., :3] * 255).astype(np.uint8)
-    flat = rgb.reshape(-1, 3).astype(int)
-    assert len(np.unique(flat, axis=0)) > 100, f"{path.name}: nearly flat image"
-    saturated = flat[flat.max(axis=1) - flat.min(axis=1) > 60]
+    flat = rgb.reshape(-1, 3).astype(np.int64)
+    colour = flat[:, 0] << 16 | flat[:, 1] << 8 | flat[:, 2]  # one integer per colour: a fast unique
+    assert len(np.unique(colour)) > 100, f"{path.name}: nearly flat image"
+    saturated = colour[flat.max(axis=1) - flat.min(axis=1) > 60]
     assert len(saturated) >= min_data_pixels, f"{path.name}: {len(saturated)} coloured pixels, no data drawn"
-    assert len(np.unique(saturated, axis=0)) >= 3, f"{path.name}: data in fewer than 3 colours"
+    assert len(np.unique(saturated)) >= 3, f"{path.name}: data in fewer than 3 colours"
     return rgb
