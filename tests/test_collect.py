@@ -48,11 +48,10 @@ def test_reference_is_complete(reference: Path) -> None:
         assert demos.attrs["episodes"] == EPISODES and demos.attrs["seed"] == 3 and demos.attrs["hole"] == "fixed"
         assert len(demos.demos) == EPISODES
         full = [n for n in demos.demos if demos.outcome(n) == "full"]
-        assert len(full) >= EPISODES - 1, "the expert succeeds"
+        assert full == demos.demos, "seed 3: the expert fully inserts in all 12 episodes"
         masks = [demos.split(s) for s in SPLITS]
         assert sorted(sum(masks, []), key=lambda n: int(n[5:])) == full
-        assert [len(m) for m in masks] == [round(0.6 * len(full)), round(0.2 * len(full)),
-                                           len(full) - round(0.6 * len(full)) - round(0.2 * len(full))]
+        assert [len(m) for m in masks] == [7, 2, 3]  # 60/20/20 of 12, rounded
 
 
 def test_same_content_whatever_the_workers(reference: Path, tmp_path: Path) -> None:
@@ -167,7 +166,7 @@ def test_force_replaces_output_and_partial_run(reference: Path, tmp_path: Path) 
 def test_failed_episodes_are_stored_but_not_in_masks(tmp_path: Path) -> None:
     pressing = ExpertConfig(press_depth=0.02)  # the servo pushes ~100 N into the platform: protective stop
     summary = collect(tmp_path / "abort.hdf5", 3, workers=1, expert_config=pressing, progress=False)
-    assert summary.outcomes["force_abort"] >= 1 and sum(summary.outcomes.values()) == 3
+    assert summary.outcomes == {"full": 0, "partial": 0, "touch": 0, "force_abort": 3, "no_contact": 0}
     with open_demos(summary.out) as demos:
         outcomes = {n: demos.outcome(n) for n in demos.demos}
         assert len(outcomes) == 3 and sorted(outcomes.values()) == sorted(
@@ -200,6 +199,32 @@ def test_cli_collects_and_prints_a_summary(tmp_path: Path, capsys: pytest.Captur
     assert line.startswith("3 episodes (full 3)") and "demos/min" in line and "kB/demo" in line
     with h5py.File(out, "r") as f:
         assert len(f["data"]) == 3
+
+
+def test_cli_collects_with_the_hole_randomised(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``pih collect --hole random`` to completion: a valid file whose episodes each have their own
+    hole over the 200 mm workspace, the start 20 mm above it, and every outcome recorded."""
+    import numpy as np
+
+    out = tmp_path / "random.hdf5"
+    assert main(["collect", "--episodes", "4", "--hole", "random", "--seed", "2", "--out", str(out), "--workers", "1",
+                 "--no-progress"]) == 0
+    assert capsys.readouterr().out.startswith("4 episodes (full 4)")
+    with open_demos(out) as demos:
+        assert demos.attrs["hole"] == "random" and demos.attrs["episodes"] == 4 and len(demos.demos) == 4
+        episodes = [demos.episode(n) for n in demos.demos]
+        assert sorted(n for s in SPLITS for n in demos.split(s)) == sorted(demos.demos)
+    cfg = EnvConfig()
+    holes = np.array([e.hole_position for e in episodes])
+    assert len({tuple(h) for h in holes}) == 4, "each episode has its own hole"
+    offsets = holes[:, :2] - cfg.scene.train_hole_xy
+    assert np.abs(offsets).max() <= cfg.hole_workspace_half and np.abs(offsets).max() > 0.02
+    np.testing.assert_array_equal(holes[:, 2], cfg.scene.platform_height)
+    for e in episodes:
+        assert e.outcome == "full" and np.isfinite(e.peak_force) and 0 < e.peak_force < 50.0
+        start = e.ee[0].astype(float) - e.hole_position
+        assert np.abs(start[:2]).max() <= cfg.start_half_size and start[2] == pytest.approx(cfg.start_height, abs=1e-3)
+        assert np.abs(e.ee[-1][:2] - e.hole_position[:2]).max() < 0.001, "it ends in its own hole"
 
 
 @pytest.mark.parametrize("kind", sorted(BAD))

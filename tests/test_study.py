@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -82,7 +84,7 @@ def test_presets_and_overrides() -> None:
     assert resolve("smoke", seeds=3, episodes=5).seeds == 3
     with pytest.raises(PihError, match="unknown preset 'nope'; choose one of: smoke, quick, paper"):
         resolve("nope")
-    with pytest.raises(PihError):
+    with pytest.raises(PihError, match="invalid study setting: episodes must be >= 1"):
         resolve("smoke", episodes=0)
 
 
@@ -161,6 +163,7 @@ def test_run_plan_respects_deps_and_exclusive_tasks(tmp_path: Path, counting_kin
     marker = json.loads((tmp_path / ".tasks/d.json").read_text())
     assert marker["key"] == p.keys["d"] and marker["deps"] == {"b": p.keys["b"], "c": p.keys["c"]}
     assert marker["result"] == {"value": 4} and not (tmp_path / ".tasks/d.started.json").exists()
+    assert (marker["executor"], marker["node"]) == ("inline", f"{socket.gethostname()}/{os.getpid()}")
 
 
 def test_finished_tasks_are_skipped_and_a_change_reruns_only_downstream(tmp_path: Path, counting_kind) -> None:
@@ -182,7 +185,7 @@ def test_a_rerun_invalidates_the_old_marker_before_touching_the_output(tmp_path:
     _run(tmp_path, _graph(v=1))
     FAIL.add("a")
     try:
-        with pytest.raises(PihError):
+        with pytest.raises(PihError, match="task a failed: boom"):
             _run(tmp_path, _graph(v=2))  # a's output is being replaced when it dies
     finally:
         FAIL.clear()

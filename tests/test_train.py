@@ -5,8 +5,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -19,7 +21,7 @@ from pih.errors import PihError
 from pih.policies.losses import per_sample_loss, rollout, windows
 from pih.policies.policy import Policy
 from pih.train import TrainConfig, train
-from test_train_data import write_demos
+from figure_check import assert_figure
 
 FAST = dict(epochs=4, batch_size=32, patience=50, encoder_weights="random")
 
@@ -28,8 +30,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_demos(tmp_path_factory.mktemp("train") / "demos.hdf5", episodes=10)
+def demos(real_demos: Path) -> Path:
+    """The session's real expert demonstrations (tests/conftest.py)."""
+    return real_demos
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +61,7 @@ def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_p
     assert summary["valid_loss"] == pytest.approx(min(float(r["valid_loss"]) for r in rows), rel=1e-6)
     assert summary["best_epoch"] == 1 + int(np.argmin([float(r["valid_loss"]) for r in rows]))
     assert summary["test_loss"] > 0 and summary["samples"]["train"] > 0
-    assert (run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert_figure(run / "loss_curve.png", (600, 400))
     assert not (run / "state.safetensors").exists()
     assert not [p for p in run.iterdir() if p.name.startswith(".tmp")]
 
@@ -141,11 +144,11 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(demos: Path, e
         checkpoint(*args)
         done.append(1)
         if len(done) == 2:
-            raise KeyboardInterrupt
+            raise KeyboardInterrupt("after epoch 2")
 
     monkeypatch.setattr(train_mod, "_checkpoint_epoch", interrupt_after_two)
     cut = dataclasses.replace(cfg, out=tmp_path / "cut")
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt, match="after epoch 2"):
         train(cut, progress=False)
     monkeypatch.setattr(train_mod, "_checkpoint_epoch", checkpoint)
     assert (cut.out / "state.safetensors").exists() and not (cut.out / "model.safetensors").exists()
@@ -184,7 +187,11 @@ def test_clear_errors(demos: Path, tmp_path: Path) -> None:
         train(_cfg(demos, tmp_path / "a", "resnet+foo"), progress=False)
     with pytest.raises(PihError, match="needs the EEf model"):
         train(_cfg(demos, tmp_path / "b", horizon=3), progress=False)
-    no_ft = write_demos(tmp_path / "no_ft.hdf5", episodes=5, drop="obs/ft")
+    no_ft = tmp_path / "no_ft.hdf5"
+    shutil.copyfile(demos, no_ft)
+    with h5py.File(no_ft, "r+") as f:
+        for name in f["data"]:
+            del f["data"][name]["obs/ft"]
     with pytest.raises(PihError, match="obs/ft"):
         train(_cfg(no_ft, tmp_path / "c", "resnet+ft"), progress=False)
     with pytest.raises(PihError, match="nowhere does not exist"):
