@@ -304,6 +304,40 @@ def test_ray_executor_gives_the_same_results(study, tmp_path: Path) -> None:
     _drop_runs(root)
 
 
+@pytest.mark.slow
+def test_ray_cluster_of_two_one_cpu_nodes_finishes_the_study(study, tmp_path: Path) -> None:
+    """A real multi-node cluster (ray.cluster_utils.Cluster: two 1-CPU nodes): the exclusive tasks
+    ask for at most the largest node's CPUs instead of staying pending forever, every task says
+    it ran on Ray, both nodes take work, and the results equal the local executor's."""
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    _, results = study
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    cluster.add_node(num_cpus=1)
+    try:
+        cluster.wait_for_nodes()
+        root = tmp_path / "cluster"
+        _reproduce(root, "--executor", "ray", "--ray-address", cluster.address, "--networks", "2.4,1.3")
+    finally:
+        cluster.shutdown()
+    markers = _markers(root)
+    assert {m["executor"] for m in markers.values()} == {"ray"}
+    assert len({m["node"].rsplit("/", 1)[0] for m in markers.values()}) == 2  # both nodes ran tasks
+    local = {n["network_id"]: n for n in results["networks"]}
+    for net in _results(root)["networks"]:
+        assert net == local[net["network_id"]], net["network_id"]
+    _drop_runs(root)
+
+
+def test_largest_node_cpus_reads_live_nodes_only() -> None:
+    from pih.study.executors import largest_node_cpus
+
+    nodes = [{"Alive": True, "Resources": {"CPU": 1.0}}, {"Alive": False, "Resources": {"CPU": 8.0}},
+             {"Alive": True, "Resources": {"CPU": 2.0, "GPU": 1.0}}, {"Alive": True, "Resources": {}}]
+    assert largest_node_cpus(nodes) == 2 and largest_node_cpus([]) == 0
+
+
 # ------------------------------------------------------------------ errors
 def _one_line_error(argv: list[str]) -> str:
     proc = subprocess.run([*PIH, *argv], capture_output=True, text=True, timeout=120)

@@ -185,9 +185,13 @@ class RayExecutor:
         if self._started:
             ray.init(**_ray_init_args(workers, address))
         self._remote = ray.remote(max_retries=0)(execute)
+        self.node_cpus = largest_node_cpus(ray.nodes())
+        """CPUs of the cluster's largest live node: an exclusive task asks for at most that many
+        (asking for more than any node has leaves a Ray task pending forever, without an error)."""
 
     def submit(self, run: TaskRun) -> Any:
-        return self._remote.options(num_cpus=run.cores).remote(replace(run, executor="ray"))
+        cores = max(1, min(run.cores, self.node_cpus or run.cores))
+        return self._remote.options(num_cpus=cores).remote(replace(run, executor="ray", cores=cores))
 
     def wait_any(self, handles: list[Any]) -> list[tuple[Any, dict | None, BaseException | None]]:
         done, _ = self._ray.wait(handles, num_returns=1)
@@ -202,6 +206,12 @@ class RayExecutor:
     def close(self, abort: bool = False) -> None:
         if self._started:
             self._ray.shutdown()
+
+
+def largest_node_cpus(nodes: list[dict]) -> int:
+    """The CPU count of the largest live node in ``ray.nodes()`` (0 when none reports CPUs)."""
+    counts = [int(n.get("Resources", {}).get("CPU", 0)) for n in nodes if n.get("Alive", True)]
+    return max(counts, default=0)
 
 
 def _ray_init_args(workers: int, address: str | None) -> dict:
