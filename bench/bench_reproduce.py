@@ -1,4 +1,4 @@
-"""``pih reproduce --preset paper``: wall time and peak memory of the whole study (about 30 min).
+"""``pih reproduce --preset paper``: wall time and peak memory of the whole study.
 
 Not in the default set; run it by name: ``python bench/run.py reproduce``. The study runs as a
 subprocess (``python -m pih.cli reproduce --preset PRESET --out TMP --no-progress``) into a fresh
@@ -29,7 +29,10 @@ from common import Figure
 PRESET = os.environ.get("PIH_BENCH_PRESET", "paper")
 WARM = os.environ.get("PIH_BENCH_WARM") == "1"
 OUT = os.environ.get("PIH_BENCH_OUT")
-TARGET_MINUTES = 30.0
+TARGET_MINUTES = {("paper", False): 8.0, ("paper", True): 1.0, ("thorough", False): 45.0}
+"""Wall-time targets by (preset, rerun): cold paper <= 8 min, a warm rerun after a code-free change
+<= 1 min (``PIH_BENCH_WARM=1 PIH_BENCH_OUT=<a finished study>``: every task cached, the report
+alone), cold thorough <= 45 min (second round)."""
 SAMPLE_S = 0.5
 
 
@@ -100,10 +103,11 @@ def run() -> list[Figure]:
         raise RuntimeError(f"pih reproduce --preset {PRESET} exited with status {code}")
     minutes = seconds / 60
     cache = "warm cache (the user's)" if WARM else "cold cache (a fresh PIH_CACHE_DIR: encoder pre-training and features included)"
-    target = f"<= {TARGET_MINUTES:.0f}" if PRESET == "paper" else ""
+    bound = TARGET_MINUTES.get((PRESET, WARM and OUT is not None))
+    target = f"<= {bound:.0f}" if bound is not None else ""
     return [
-        Figure(f"reproduce --preset {PRESET}, wall time", minutes, "min", target,
-               minutes <= TARGET_MINUTES if target else None, f"{cache}; {os.cpu_count()} cores"),
+        Figure(f"reproduce --preset {PRESET}{' (warm)' if WARM else ''}, wall time", minutes, "min", target,
+               minutes <= bound if bound is not None else None, f"{cache}; {os.cpu_count()} cores"),
         Figure(f"reproduce --preset {PRESET}, peak memory of one process", largest / 2**30, "GiB",
                note="ru_maxrss of the children"),
         Figure(f"reproduce --preset {PRESET}, peak memory of the process tree", tree / 2**30, "GiB",

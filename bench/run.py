@@ -28,11 +28,6 @@ def main(argv: list[str]) -> int:
     if unknown:
         print(f"bench: unknown benchmark(s) {unknown}; choose from {list(BENCHMARKS)}", file=sys.stderr)
         return 2
-    # Before any benchmark renders: torchvision loads triton, whose LLVM segfaults on import once
-    # Mesa's EGL has loaded its own (bench_env renders first). Here, not at the top: spawned
-    # workers (collection) re-import this module and need not pay for torch.
-    import torchvision  # noqa: F401
-
     failed = []
     for name in names:
         try:

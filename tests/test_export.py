@@ -15,7 +15,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import torchvision  # noqa: F401  (before anything renders: torchvision loads triton, whose LLVM crashes beside Mesa's once EGL is up)
 
 from pih.errors import PihError
 

@@ -21,11 +21,9 @@ Weights (``--encoder-weights``), resolved by :func:`resolve_encoder_weights`:
 Each source has a ``weights_id`` that names its exact weights (the file's SHA-256 for files), the
 key under which image features are cached.
 
-Import order: torchvision is imported here, at module level, on purpose. It loads
-``torch._dynamo`` and with it triton, whose bundled LLVM segfaults the process when it is loaded
-*after* Mesa's software OpenGL (EGL/llvmpipe) has created a context; loaded before, both work.
-Importing :mod:`pih.train` or :mod:`pih.policies.policy` before rendering keeps a process safe
-(``torch.optim.Adam`` also imports ``torch._dynamo`` on first use).
+Import order does not matter: :mod:`pih.sim.render` loads triton (which torchvision and
+``torch._dynamo`` import, and whose bundled LLVM used to segfault a process once Mesa's
+llvmpipe had created a GL context) before its first GL context (``tests/test_render.py``).
 """
 
 from __future__ import annotations

@@ -65,7 +65,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
@@ -191,15 +191,30 @@ def ensure_sim_encoder(seed: int = 0, progress: bool = True, config: PretrainCon
     config = config or PretrainConfig()
     if int(seed) != seed or seed < 0:
         raise PihError(f"invalid pretrain setting: seed must be a non-negative integer, got {seed}")
-    path = encoder_path(seed, config)
+    return build_cached(encoder_path(seed, config), cache_key(config, seed), lambda: pretrain(seed, config, progress),
+                        force, summary_line if progress else None)
+
+
+def build_cached(path: Path, key: str, build: "Callable[[], tuple[dict, dict[str, torch.Tensor]]]", force: bool,
+                 line: "Callable[[dict], str] | None", kind: str = "pih-sim-encoder") -> Path:
+    """``path`` once cached (weights and sidecar), else ``build()`` -> (record, state) saved there
+    under an flock on ``<path>.lock`` (a caller that waited on it finds the cache and returns);
+    ``line(record)`` goes to stderr when given. ``force`` rebuilds."""
+    from pih.io import locked, remove_stale
+
     if not force and is_cached(path):
         return path
-    record, state = pretrain(seed, config, progress)
-    record["weights_file"] = path.name
-    record["key"] = cache_key(config, seed)
-    _save(path, state, record)
-    if progress:
-        print(summary_line(record), file=sys.stderr)
+    with locked(path.with_name(path.name + ".lock")):
+        if not force and is_cached(path):
+            return path
+        remove_stale(path)
+        remove_stale(path.with_suffix(".json"))
+        record, state = build()
+        record["weights_file"] = path.name
+        record["key"] = key
+        _save(path, state, record, kind)
+    if line is not None:
+        print(line(record), file=sys.stderr)
     return path
 
 
@@ -211,7 +226,7 @@ def summary_line(record: dict) -> str:
             f"loss {h['loss']:.4f} vs baseline {h['baseline_loss']:.4f}, {record['seconds']['total']:.0f} s")
 
 
-def _save(path: Path, state: dict, record: dict) -> None:
+def _save(path: Path, state: dict, record: dict, kind: str = "pih-sim-encoder") -> None:
     """Sidecar first, weights last: the weights file's presence means the pair is complete."""
     from safetensors.torch import save_file
 
@@ -220,7 +235,7 @@ def _save(path: Path, state: dict, record: dict) -> None:
     write_json(path.with_suffix(".json"), record)
     with atomic_path(path) as tmp:
         # One metadata key: safetensors writes a metadata map in hash order, which differs between runs.
-        info = {"kind": "pih-sim-encoder", "format_version": FORMAT_VERSION, "architecture": "torchvision resnet18 without fc"}
+        info = {"kind": kind, "format_version": FORMAT_VERSION, "architecture": "torchvision resnet18 without fc"}
         save_file(state, str(tmp), metadata={"pih": json.dumps(info, sort_keys=True)})
 
 

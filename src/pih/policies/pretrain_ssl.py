@@ -89,6 +89,7 @@ import numpy as np
 from pih.errors import PihError
 from pih.policies.pretrain import (
     IMAGENET_MEAN,
+    build_cached,
     IMAGENET_STD,
     TARGET,
     PretrainConfig,
@@ -97,7 +98,6 @@ from pih.policies.pretrain import (
     _lr_lambda,
     encoder_state,
     heldout_metrics,
-    is_cached,
     render_datasets,
     scene_fingerprint,
 )
@@ -194,28 +194,14 @@ def ensure_ssl_encoder(seed: int = 0, progress: bool = True, config: SslConfig |
     With ``progress``, tqdm bars for rendering and training and a one-line summary go to stderr.
     Training holds an flock on ``<weights>.lock``; a caller that waited on it finds the cache.
     """
-    from pih.io import locked, remove_stale
-
     config = config or SslConfig()
     if not isinstance(config, SslConfig):
         raise PihError(f"invalid pretrain setting: the ssl encoder needs an SslConfig, got {type(config).__name__}")
     if int(seed) != seed or seed < 0:
         raise PihError(f"invalid pretrain setting: seed must be a non-negative integer, got {seed}")
     path = encoder_path(seed, config)
-    if not force and is_cached(path):
-        return path
-    with locked(path.with_name(path.name + ".lock")):
-        if not force and is_cached(path):
-            return path
-        remove_stale(path)
-        remove_stale(path.with_suffix(".json"))
-        record, state = pretrain(seed, config, progress)
-        record["weights_file"] = path.name
-        record["key"] = cache_key(config, seed)
-        _save(path, state, record)
-    if progress:
-        print(summary_line(record), file=sys.stderr)
-    return path
+    return build_cached(path, cache_key(config, seed), lambda: pretrain(seed, config, progress), force,
+                        summary_line if progress else None, KIND)
 
 
 def summary_line(record: dict) -> str:
@@ -225,18 +211,6 @@ def summary_line(record: dict) -> str:
             f"{h[-1]['train_loss']:.3f}; linear probe held-out error {p['ssl']['mean_error_mm']:.1f} mm "
             f"(random init {p['random']['mean_error_mm']:.1f} mm, predict-the-mean "
             f"{p['ssl']['baseline_mean_error_mm']:.1f} mm), {record['seconds']['total']:.0f} s")
-
-
-def _save(path: Path, state: dict, record: dict) -> None:
-    """Sidecar first, weights last: the weights file's presence means the pair is complete."""
-    from safetensors.torch import save_file
-
-    from pih.io import atomic_path, write_json
-
-    write_json(path.with_suffix(".json"), record)
-    with atomic_path(path) as tmp:
-        info = {"kind": KIND, "format_version": FORMAT_VERSION, "architecture": "torchvision resnet18 without fc"}
-        save_file(state, str(tmp), metadata={"pih": json.dumps(info, sort_keys=True)})
 
 
 # --------------------------------------------------------------------------- augmentations

@@ -36,7 +36,7 @@ from pih.io import atomic_path
 from pih.study.failures import FAILURE_MODES, count_modes
 from pih.study.paper_table import CONTROLLER_ORDER, EEF_NOTE, HORIZONS, TABLE2, PaperRow
 from pih.study.questions import Answer
-from pih.study.stats import Z95, seed_mean_std, wilson_interval
+from pih.study.stats import Z95, seed_mean_std, wilson_interval  # noqa: F401  (Z95, wilson_interval: re-exported)
 
 PAPER_COLOURS = {1: "tab:blue", 2: "tab:green", 3: "m"}
 """The trajectory figure's colours: blue, green, magenta for K = 1, 2, 3, as in the paper."""
