@@ -95,6 +95,9 @@ def test_mcnemar_exact_matches_the_binomial_tail() -> None:
     assert stats.mcnemar_exact(10, 0) == pytest.approx(2 * 0.5 ** 10)
     assert stats.mcnemar_exact(8, 2) == pytest.approx(2 * sum(math.comb(10, i) for i in range(3)) / 2 ** 10)
     assert stats.mcnemar_exact(2, 8) == stats.mcnemar_exact(8, 2)
+    # a study's pooled question has thousands of discordant pairs: no overflow, a tail that underflows to 0
+    assert stats.mcnemar_exact(1500, 0) == 0.0 and stats.mcnemar_exact(1000, 1000) == 1.0
+    assert stats.mcnemar_exact(1100, 900) == pytest.approx(1.0e-5, rel=0.5)
 
 
 def test_wilson_interval_and_seed_spread() -> None:

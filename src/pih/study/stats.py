@@ -130,8 +130,8 @@ def mcnemar_exact(a_only: int, b_only: int) -> float:
     k, m = min(a_only, b_only), a_only + b_only
     if m == 0:
         return 1.0
-    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0 ** m
-    return min(1.0, 2.0 * tail)
+    tail = sum(math.comb(m, i) for i in range(k + 1))  # exact integers: 2.0 ** m overflows past m = 1023
+    return min(1.0, 2 * tail / (1 << m))
 
 
 def paired_effect(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES) -> PairedEffect:
