@@ -216,3 +216,12 @@ def test_failure_figures_draw_the_traces_and_the_training_range(tmp_path) -> Non
         assert len(colours) > 50  # drawn, not blank
     seen = report._closed_loop_ft(evals)
     assert seen.shape == (3 * 31 + 151, 6)  # every reading of the F/T-fed rows' traces (1.2, 1.4, 2.4, 3.7)
+
+
+def test_success_figure_draws_rows_at_100_and_0_percent(tmp_path) -> None:
+    """A Wilson bound equal to the rate up to rounding (150 of 150) must not make a negative whisker."""
+    evals = report.Evals()
+    evals.add("1.1", "random", _record(150, n=150), seed=0)
+    evals.add("1.2", "fixed", _record(0, n=150), seed=0)
+    path = report.figure_success(report.build_rows(evals), tmp_path / "s.png")
+    assert path.is_file() and path.stat().st_size > 10_000

@@ -448,6 +448,7 @@ def figure_success(rows: Sequence[Row], path: Path) -> Path:
             vals = [pick(r).percent("full") for _, r in present]
             cis = [pick(r).full_ci() for _, r in present]
             err = np.array([[v - lo for v, (lo, _) in zip(vals, cis)], [hi - v for v, (_, hi) in zip(vals, cis)]])
+            err = np.clip(err, 0.0, None)  # at 0 % or 100 % the bound equals the rate up to rounding
             ax.bar(xs, vals, width=0.25, yerr=err, capsize=2, color=PAPER_COLOURS[k], alpha=0.8, label=f"K={k}")
             if panel == 0:
                 ax.scatter(xs, [r.paper.full for _, r in present], marker="x", color="black", zorder=3,
