@@ -218,6 +218,14 @@ def build_cached(path: Path, key: str, build: "Callable[[], tuple[dict, dict[str
     return path
 
 
+def record_header(kind: str, seed: int, config: PretrainConfig, env_config: EnvConfig,
+                  format_version: int = FORMAT_VERSION) -> dict:
+    """The first keys of a pre-trained encoder's sidecar record: what it is and what built it."""
+    return {"kind": kind, "format_version": format_version,
+            "architecture": "torchvision.models.resnet18 (state_dict without fc.*)", "seed": int(seed),
+            "config": config.to_dict(), "env_config": env_config.to_dict(), "scene": scene_fingerprint(env_config)}
+
+
 def summary_line(record: dict) -> str:
     """One line: images, epochs, held-out error against the predict-the-mean baseline, seconds."""
     c, h = record["config"], record["heldout"]
@@ -520,13 +528,7 @@ def pretrain(seed: int, config: PretrainConfig, progress: bool = True) -> tuple[
     state, history, metrics = fit(seed, config, data["train"], data["held-out"], progress)
     total = time.perf_counter() - t0
     record = {
-        "kind": "pih-sim-encoder",
-        "format_version": FORMAT_VERSION,
-        "architecture": "torchvision.models.resnet18 (state_dict without fc.*)",
-        "seed": int(seed),
-        "config": config.to_dict(),
-        "env_config": env_config.to_dict(),
-        "scene": scene_fingerprint(env_config),
+        **record_header("pih-sim-encoder", seed, config, env_config),
         "pretext": {"target": TARGET, "target_mean_m": metrics.pop("target_mean_m"),
                     "target_std_m": metrics.pop("target_std_m"),
                     "loss": "MSE of per-axis standardised targets, encoder in eval mode, linear fc read-out"},

@@ -90,6 +90,7 @@ from pih.errors import PihError
 from pih.policies.pretrain import (
     IMAGENET_MEAN,
     build_cached,
+    record_header,
     IMAGENET_STD,
     TARGET,
     PretrainConfig,
@@ -422,13 +423,7 @@ def pretrain(seed: int, config: SslConfig, progress: bool = True) -> tuple[dict,
     measured = probe(state, data, config)
     t_end = time.perf_counter()
     record = {
-        "kind": KIND,
-        "format_version": FORMAT_VERSION,
-        "architecture": "torchvision.models.resnet18 (state_dict without fc.*)",
-        "seed": int(seed),
-        "config": config.to_dict(),
-        "env_config": env_config.to_dict(),
-        "scene": scene_fingerprint(env_config),
+        **record_header(KIND, seed, config, env_config, FORMAT_VERSION),
         "objective": {"name": "SimCLR NT-Xent", "temperature": config.temperature, "views_per_image": 2,
                       "projection": f"512 -> 512 -> BatchNorm -> ReLU -> {config.projection_dim}, discarded",
                       "labels": "none (the rendered targets are used by the probe only)"},

@@ -31,6 +31,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from pih.envs.outcomes import OutcomeThresholds
+from pih.sim.scene import SceneConfig
+
 FAILURE_MODES: tuple[str, ...] = ("landing_impact", "jammed", "partial", "drifted", "pushed_misaligned", "stalled")
 """Failure classes, in the report's column order."""
 
@@ -39,9 +42,9 @@ FAILURE_MODES: tuple[str, ...] = ("landing_impact", "jammed", "partial", "drifte
 class FailureThresholds:
     """Thresholds of :func:`failure_mode` (mm, N, control steps)."""
 
-    half_clearance: float = 0.35
-    """Radial gap between peg and hole, mm (the scene's clearance / 2)."""
-    entry_depth: float = 1.0
+    half_clearance: float = SceneConfig().clearance / 2 * 1000.0
+    """Radial gap between peg and hole, mm (the default scene's clearance / 2)."""
+    entry_depth: float = OutcomeThresholds().entry_depth * 1000.0
     """Depth below the rim inside the hole that counts as entered, mm (the outcome's)."""
     jam_lateral: float = 0.25
     """Lateral error at the end of an entered episode that puts the peg against the wall, mm."""
