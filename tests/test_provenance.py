@@ -110,7 +110,7 @@ def test_model_weights_carry_their_own_provenance(run: Path) -> None:
     info = json.loads(meta["pih"])
     config = json.loads((run / "config.json").read_text())
     assert info["format"] == "pih-run" and info["controller"] == "eef"
-    paths_and_flags = ("data", "out", "resume", "force")
+    paths_and_flags = ("data", "out", "resume", "force", "encoder_store")
     assert info["train_config"] == {k: v for k, v in config["train_config"].items() if k not in paths_and_flags}
     assert info["train_config"]["seed"] == 3
     assert info["dataset_fingerprint"] == config["dataset"]["fingerprint"]

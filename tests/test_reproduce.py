@@ -96,6 +96,12 @@ def test_smoke_writes_runs_evaluations_and_figures(study) -> None:
     for paper in TABLE2:
         assert (root / "runs" / f"{paper.network_id}_{paper.controller}" / "model.safetensors").is_file()
     assert (root / "runs" / "eef" / "model.safetensors").is_file()
+    # the study's one frozen encoder is stored once and referenced from every image controller
+    (encoder,) = (root / "encoders").iterdir()
+    for paper in TABLE2:
+        run = root / "runs" / f"{paper.network_id}_{paper.controller}"
+        assert json.loads((run / "config.json").read_text())["encoder"]["sha256"] == encoder.stem
+        assert (run / "model.safetensors").stat().st_size < encoder.stat().st_size / 10
     for name, size in (("success_by_controller", (1320, 462)), ("trajectories", (1100, 462)),
                        ("loss_curves", (1430, 440))):
         assert_figure(root / "figures" / f"{name}.png", size)

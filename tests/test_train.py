@@ -12,7 +12,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file
 
 import pih.train as train_mod
 from pih.cli import main
@@ -45,7 +44,8 @@ def _cfg(demos: Path, out: Path, controller: str = "resnet+ee+ft-feat", **kw) ->
 
 
 def _weights(run: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(run / "model.safetensors"))
+    """Every tensor of the loaded controller (a frozen encoder comes from the encoder store)."""
+    return Policy.load(run).module.state_dict()
 
 
 def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_path: Path) -> None:

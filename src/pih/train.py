@@ -5,7 +5,9 @@
 - ``config.json``: the resolved config, the controller spec, the architecture, the encoder
   weights, the dataset's env config and fingerprint, the EEf used (K > 1), provenance.
 - ``model.safetensors``: the best-on-validation :class:`~pih.policies.controllers.PolicyModule`
-  (encoder, feature MLP, head, normalisation buffers), enough to act; its metadata repeats the
+  (feature MLP, head, normalisation buffers; the encoder too when fine-tuned, else a frozen
+  encoder is stored once by content, :mod:`pih.policies.encoder_store`), enough to act with
+  that encoder file; its metadata repeats the
   train config, dataset fingerprint and provenance (:func:`model_metadata`).
 - ``metrics.csv`` (per-epoch train/valid loss, mm^2), ``loss_curve.png``, ``summary.json`` (best
   epoch, valid and test loss; written last, it marks the run as finished).
@@ -44,6 +46,7 @@ from pih.data.demos import SplitArrays
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
 from pih.policies.controllers import ControllerNet, ControllerSpec, PolicyModule, build_net, get_controller
+from pih.policies.encoder_store import store_encoder
 from pih.policies.encoders import EncoderWeights, ImageEncoder, file_sha256, resolve_encoder_weights
 from pih.policies.losses import LOSS_UNIT, RolloutModel, freeze, per_sample_loss, rollout, windows
 from pih.policies.policy import CONFIG_FILE, MODEL_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, Policy
@@ -95,6 +98,10 @@ class TrainConfig:
     """Hidden width of the 2-layer head."""
     finetune: bool = False
     """Train the image encoder end to end (CUDA when available) instead of using cached features."""
+    encoder_store: Path | None = None
+    """Folder the frozen encoder is written to once, as ``<sha256>.safetensors``, and referenced
+    from config.json (:mod:`pih.policies.encoder_store`); None: the run folder itself. A study
+    shares ``OUT/encoders`` between its runs."""
     resume: bool = False
     """Continue the interrupted run in ``out`` (starts it when ``out`` does not exist)."""
     force: bool = False
@@ -103,8 +110,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", Path(self.data))
         object.__setattr__(self, "out", Path(self.out))
-        if self.eef is not None:
-            object.__setattr__(self, "eef", Path(self.eef))
+        for name in ("eef", "encoder_store"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, Path(getattr(self, name)))
         checks = [
             (self.horizon >= 1, "horizon must be >= 1"), (self.epochs >= 1, "epochs must be >= 1"),
             (self.batch_size >= 1, "batch size must be >= 1"), (self.lr > 0, "learning rate must be > 0"),
@@ -123,7 +131,7 @@ class TrainConfig:
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
 
 
-_NOT_COMPARED_ON_RESUME = ("data", "out", "resume", "force")
+_NOT_COMPARED_ON_RESUME = ("data", "out", "resume", "force", "encoder_store")
 SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 
 
@@ -132,7 +140,11 @@ SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 class SplitTensors:
     """One split in memory. ``x``: image features (N, 512) float32 (frozen encoder), images
     (N, H, W, 3) uint8 (finetune) or None; ``ft`` (N, 6); ``ee`` (N, 3) m; ``actions`` (N, 3) m;
-    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``)."""
+    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``).
+
+    ``normalized``: ``x``, ``ft`` and ``ee`` already went through the controller's normalisers
+    (:func:`prenormalize`); ``rollout_ee`` (N, 3) m is then the measured ee the K-step rollout
+    starts from (else ``ee`` is)."""
 
     x: torch.Tensor | None
     ft: torch.Tensor | None
@@ -140,13 +152,50 @@ class SplitTensors:
     actions: torch.Tensor
     index: torch.Tensor
     mask: torch.Tensor
+    normalized: bool = False
+    rollout_ee: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
 
     def to(self, device: torch.device) -> "SplitTensors":
-        move = lambda t: None if t is None else t.to(device)  # noqa: E731
+        move = lambda t: t.to(device) if isinstance(t, torch.Tensor) else t  # noqa: E731
         return SplitTensors(*(move(getattr(self, f.name)) for f in dataclasses.fields(self)))
+
+    def rows(self, rows: torch.Tensor | None = None) -> "Rows":
+        """The per-sample inputs of ``rows`` (all of them, uncopied, when None), in that order."""
+        pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows])  # noqa: E731
+        start = self.rollout_ee if self.normalized else self.ee
+        return Rows(pick(self.x), pick(self.ft), pick(self.ee), pick(start), pick(self.index), pick(self.mask))
+
+
+@dataclass
+class Rows:
+    """Samples of a split taken out in some order (see :meth:`SplitTensors.rows`); their targets
+    still index the split's ``actions``."""
+
+    x: torch.Tensor | None
+    ft: torch.Tensor | None
+    ee: torch.Tensor | None
+    start_ee: torch.Tensor | None
+    index: torch.Tensor
+    mask: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def slice(self, start: int, stop: int) -> "Rows":
+        """Samples ``start:stop`` (views, no copy)."""
+        parts = (getattr(self, f.name) for f in dataclasses.fields(self))  # astuple would deep-copy the tensors
+        return Rows(*(None if t is None else t[start:stop] for t in parts))
+
+
+def prenormalize(split: SplitTensors, net: ControllerNet) -> SplitTensors:
+    """``split`` with its inputs through ``net``'s (fitted, fixed) normalisers once, so an epoch
+    does not repeat them per batch; same numbers as normalising per batch (element-wise)."""
+    with torch.no_grad():
+        x, ft, ee = net.normalize_inputs(split.x, split.ft, split.ee)
+    return SplitTensors(x, ft, ee, split.actions, split.index, split.mask, normalized=True, rollout_ee=split.ee)
 
 
 @dataclass
@@ -195,11 +244,17 @@ Predictor = Callable[[torch.Tensor | None, torch.Tensor | None, torch.Tensor | N
 def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
                eef: RolloutModel | None) -> torch.Tensor:
     """Per-sample loss (B,) mm^2 of ``rows`` of ``split``: eq. 2 with horizon ``horizon``."""
-    pick = lambda t: None if t is None else t[rows]  # noqa: E731
-    first = model(pick(split.x), pick(split.ft), pick(split.ee))
-    index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
-    ee = split.ee[rows] if horizon > 1 else None
-    return per_sample_loss(rollout(first, ee, horizon, eef), split.actions[index], mask)
+    return rows_loss(model, split.rows(rows), split, horizon, eef)
+
+
+def rows_loss(model: Predictor, rows: Rows, split: SplitTensors, horizon: int,
+              eef: RolloutModel | None) -> torch.Tensor:
+    """Per-sample loss (B,) mm^2 of samples ``rows`` taken out of ``split`` (targets from its actions)."""
+    predict = model.from_normalized if split.normalized else model
+    first = predict(rows.x, rows.ft, rows.ee)
+    index, mask = rows.index[:, :horizon], rows.mask[:, :horizon]
+    start = rows.start_ee if horizon > 1 else None
+    return per_sample_loss(rollout(first, start, horizon, eef), split.actions[index], mask)
 
 
 def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,
@@ -208,23 +263,25 @@ def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: Rol
     was_training = model.training
     model.eval()
     total = 0.0
+    every = split.rows()
     with torch.no_grad():
         for start in range(0, len(split), batch):
-            rows = torch.arange(start, min(start + batch, len(split)), device=split.actions.device)
-            total += float(batch_loss(model, split, rows, horizon, eef).sum())
+            total += float(rows_loss(model, every.slice(start, start + batch), split, horizon, eef).sum())
     model.train(was_training)
     return total / len(split)
 
 
 def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split: SplitTensors, cfg: TrainConfig,
                 eef: RolloutModel | None, generator: torch.Generator) -> float:
-    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2)."""
+    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2).
+    The split is put in that order once (one gather per tensor), then read batch by batch."""
     model.train()
     order = torch.randperm(len(split), generator=generator).to(split.actions.device)
+    shuffled = split.rows(order)
     total = 0.0
     for start in range(0, len(split), cfg.batch_size):
-        rows = order[start:start + cfg.batch_size]
-        loss = batch_loss(model, split, rows, cfg.horizon, eef).mean()
+        rows = shuffled.slice(start, start + cfg.batch_size)
+        loss = rows_loss(model, rows, split, cfg.horizon, eef).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -449,6 +506,8 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     device = _device(cfg, spec)
     data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress, feature_threads)
     model = _build_model(cfg, spec, encoder, data).to(device)
+    if isinstance(model, ControllerNet):  # frozen features: normalise each split once
+        data.splits = {k: prenormalize(v, model) for k, v in data.splits.items()}
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
                                  fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x
@@ -542,7 +601,9 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
     out, cfg = run.cfg.out, run.cfg
     module = _final_module(run, best, encoder)
     with atomic_path(out / MODEL_FILE) as tmp:
-        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp),
+        frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()
+                   if not (frozen and k.startswith("encoder."))}, str(tmp),
                   metadata=model_metadata(run.spec, cfg, fingerprint))
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
@@ -582,9 +643,12 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
         if (cfg.out / SUMMARY_FILE).is_file():  # finished; a kill after summary.json can leave the state
             (cfg.out / STATE_FILE).unlink(missing_ok=True)
             return cfg.out
-    else:
-        write_json(cfg.out / CONFIG_FILE, header)
     encoder = weights.build() if weights is not None else None
+    if encoder is not None and not cfg.finetune:
+        ref = store_encoder(encoder, cfg.encoder_store or cfg.out, cfg.out)
+        header["encoder"].update(ref.to_dict())
+    if not resuming or read_json(cfg.out / CONFIG_FILE, what="run config").get("encoder") != header["encoder"]:
+        write_json(cfg.out / CONFIG_FILE, header)  # (a run started before encoder stores gains its reference)
     run = _make_run(cfg, spec, dataset, weights, encoder, eef_net, fingerprint, progress, feature_threads)
     loop, best = LoopState(), {}
     if resuming and (cfg.out / STATE_FILE).is_file():

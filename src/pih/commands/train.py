@@ -38,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="ResNet18 weights: sim, ssl, imagenet, random or a .pth/.safetensors file "
                         f"(default: {DEFAULTS['encoder_weights']})")
     p.add_argument("--eef", type=Path, metavar="DIR", help="run folder of a trained eef controller (needed for K > 1)")
+    p.add_argument("--encoder-store", type=Path, metavar="DIR",
+                   help="folder that keeps the frozen encoder once, as <sha256>.safetensors, for every run that "
+                        "names it (default: the run folder itself)")
     p.add_argument("--epochs", type=int,
                    help=f"most epochs; the learning rate decays over them (default: {DEFAULTS['epochs']})")
     p.add_argument("--batch-size", type=int, help=f"samples per step (default: {DEFAULTS['batch_size']})")
@@ -64,7 +67,7 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
 
     given = {k: getattr(args, k) for k in _OPTIONAL if getattr(args, k) is not None}
     return TrainConfig(data=args.data, controller=args.controller, out=args.out, finetune=args.finetune,
-                       resume=args.resume, force=args.force, **given)
+                       resume=args.resume, force=args.force, encoder_store=args.encoder_store, **given)
 
 
 def _set_threads(args: argparse.Namespace) -> None:

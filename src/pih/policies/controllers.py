@@ -100,11 +100,24 @@ class ControllerNet(nn.Module):
                 norm.fit(data[key], STD_FLOORS[key])
 
     def forward(self, feat: torch.Tensor | None, ft: torch.Tensor | None, ee: torch.Tensor | None) -> torch.Tensor:
+        return self.from_normalized(*self.normalize_inputs(feat, ft, ee))
+
+    def normalize_inputs(self, feat: torch.Tensor | None, ft: torch.Tensor | None,
+                         ee: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
+        """``(feat, ft, ee)`` through their normalisers (inputs the spec does not read become None).
+        Element-wise, so normalising a whole split once gives the same numbers as per batch."""
         inputs = {"image": feat, "ft": ft, "ee": ee}
-        parts = [self.norms["image"](feat)] if self.spec.image else []
-        parts += [self.norms[k](inputs[k]) for k in self.spec.raw]
+        return tuple(self.norms[k](inputs[k]) if k in self.norms and inputs[k] is not None else None
+                     for k in ("image", "ft", "ee"))
+
+    def from_normalized(self, feat: torch.Tensor | None, ft: torch.Tensor | None,
+                        ee: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`forward` on inputs already passed through :meth:`normalize_inputs`; action (B, 3) m."""
+        inputs = {"image": feat, "ft": ft, "ee": ee}
+        parts = [feat] if self.spec.image else []
+        parts += [inputs[k] for k in self.spec.raw]
         if self.feature_mlp is not None:
-            low = torch.cat([self.norms[k](inputs[k]) for k in self.spec.features], dim=-1)
+            low = torch.cat([inputs[k] for k in self.spec.features], dim=-1)
             parts.append(self.feature_mlp(low))
         out = self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
         return self.norms["action"].inverse(out)

@@ -1,7 +1,8 @@
 """A trained controller loaded from its run folder, callable on raw observations.
 
 ``Policy.load(run_dir)`` reads ``config.json`` and ``model.safetensors`` (written by
-:func:`pih.train.train`) and rebuilds :class:`~pih.policies.controllers.PolicyModule`, the
+:func:`pih.train.train`), and the frozen encoder file config.json references by hash
+(:mod:`pih.policies.encoder_store`) and rebuilds :class:`~pih.policies.controllers.PolicyModule`, the
 ``torch.nn.Module`` from raw observations to actions with normalisation included:
 uint8 image (B, 60, 60, 3), ft (B, 6) float32 (N, N*m), ee (B, 3) float32 (m, base frame)
 -> action (B, 3) float32, metres, base frame (the set-point change the env clips to ``max_step``).
@@ -58,7 +59,7 @@ class Policy:
         config = read_json(run_dir / CONFIG_FILE, what="checkpoint config")
         spec, hidden = _parse_config(config, run_dir)
         module = build_module(spec, hidden)
-        _load_into(module, run_dir)
+        _load_into(module, run_dir, config.get("encoder") or {})
         # The camera image arrives channels-last (B, H, W, 3); keeping the weights in the same
         # memory format spares oneDNN a reorder per convolution per call (~1.8x at batch 1,
         # identical actions).
@@ -127,9 +128,17 @@ def _read_weights(path: Path) -> dict[str, torch.Tensor]:
         raise PihError(f"cannot read {path}: {exc}") from exc
 
 
-def _load_into(module: PolicyModule, run_dir: Path) -> None:
+def _load_into(module: PolicyModule, run_dir: Path, encoder: dict) -> None:
+    """Load model.safetensors into ``module``; a frozen encoder stored apart (config.json's
+    ``encoder`` block references it by hash) comes from :mod:`pih.policies.encoder_store`."""
+    from pih.policies.encoder_store import EncoderRef, load_encoder_weights
+
+    weights = _read_weights(run_dir / MODEL_FILE)
+    ref = EncoderRef.from_dict(encoder)
+    if ref is not None and module.encoder is not None and not any(k.startswith("encoder.") for k in weights):
+        weights.update({f"encoder.{k}": v for k, v in load_encoder_weights(ref, run_dir).items()})
     try:
-        module.load_state_dict(_read_weights(run_dir / MODEL_FILE), strict=True)
+        module.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         raise PihError(f"{run_dir / MODEL_FILE} does not match its config.json: {str(exc).splitlines()[0]}") from exc
 

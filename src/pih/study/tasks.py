@@ -498,6 +498,7 @@ def _features(ctx: Context) -> dict:
 
 @kind("train")
 def _train(ctx: Context) -> dict:
+    from pih.policies.encoder_store import ENCODER_DIR
     from pih.train import TrainConfig, train
 
     p = dict(ctx.params)
@@ -506,7 +507,7 @@ def _train(ctx: Context) -> dict:
 
     def run(resume: bool) -> Path:
         cfg = TrainConfig(data=ctx.input("collect"), out=ctx.out, eef=eef, resume=resume, force=not resume,
-                          encoder_weights=weights, **p)
+                          encoder_weights=weights, encoder_store=ctx.run.root / ENCODER_DIR, **p)
         return train(cfg, progress=False)
 
     run_dir = resume_or_restart(ctx, run)
