@@ -35,6 +35,31 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         tmp_path.unlink(missing_ok=True)
 
 
+
+@contextlib.contextmanager
+def new_file_path(target: str | Path) -> Iterator[Path]:
+    """Like :func:`atomic_path`, but ``target`` must not exist and is never replaced: the finished
+    file is hard-linked to it, which fails if something appeared there meanwhile (a one-line
+    :class:`PihError`; the temporary file is removed either way)."""
+    target = Path(target)
+    if target.exists():
+        raise PihError(f"{target} already exists; choose a new --out (it is never overwritten)")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp_path, 0o666 & ~_umask())
+        try:
+            os.link(tmp_path, target)
+        except FileExistsError:
+            raise PihError(f"{target} appeared while it was being written; it was left as it is") from None
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -63,12 +63,15 @@ def env_args(env_config: EnvConfig) -> dict[str, Any]:
     return {"env_name": ENV_ID, "type": ENV_TYPE, "env_kwargs": {"config": env_config.to_dict()}}
 
 
-def write_demos(path: Path, episodes: Iterable[tuple[int, Episode]], attrs: dict[str, Any]) -> dict[str, str]:
+def write_demos(path: Path, episodes: Iterable[tuple[int, Episode]], attrs: dict[str, Any],
+                masks: dict[str, list[str]] | None = None) -> dict[str, str]:
     """Write a demonstration file at ``path`` (a new file; callers write a temporary path and rename).
 
-    ``episodes`` yields ``(index, episode)`` in index order and is consumed one at a time, so only
-    one episode is in memory. ``attrs`` are the root attributes (:func:`root_attrs`). The masks
-    split the ``full`` demos with the file's seed. Returns the outcome of every demo by name.
+    ``episodes`` yields ``(index, episode)`` (collection yields them in index order; any order
+    writes the same file) and is consumed one at a time, so only one episode is in memory.
+    ``attrs`` are the root attributes (:func:`root_attrs`). The masks split the ``full`` demos with
+    the file's seed, unless ``masks`` gives them (split -> demo names, as an imported dataset
+    states them). Returns the outcome of every demo by name.
     """
     env_config = EnvConfig.from_dict(json.loads(attrs["env_config"]))
     outcomes: dict[str, str] = {}
@@ -82,7 +85,7 @@ def write_demos(path: Path, episodes: Iterable[tuple[int, Episode]], attrs: dict
             total += episode.num_samples
         data.attrs["total"] = total
         data.attrs["env_args"] = json.dumps(env_args(env_config))
-        _write_masks(f, outcomes, int(attrs["seed"]))
+        _write_masks(f, outcomes, int(attrs["seed"]), masks)
     return outcomes
 
 
@@ -101,10 +104,14 @@ def _write_demo(data: h5py.Group, name: str, episode: Episode) -> None:
             group.create_dataset(dataset_path(key), data=array)
 
 
-def _write_masks(f: h5py.File, outcomes: dict[str, str], seed: int) -> None:
+def _write_masks(f: h5py.File, outcomes: dict[str, str], seed: int, given: dict[str, list[str]] | None) -> None:
     successful = [name for name, outcome in outcomes.items() if outcome == SUCCESS]
+    if given is None:
+        splits = split_demos(successful, seed)
+    else:
+        splits = {split: sorted(given.get(split, []), key=demo_index) for split in SPLITS}
     masks = f.create_group("mask")
-    for split, names in split_demos(successful, seed).items():
+    for split, names in splits.items():
         masks.create_dataset(split, data=np.array([n.encode() for n in names], dtype="S16"), shape=(len(names),))
 
 
@@ -338,10 +345,12 @@ def _first_line(exc: BaseException) -> str:
 # ---------------------------------------------------------------- content hash
 HASH_EXCLUDED_ATTRS: frozenset[str] = frozenset({
     "pih_version", "mujoco_version", "torch_version", "git_commit", "python", "machine", "created_at",
+    "imported_from",
 })
 """Root attributes :func:`content_hash` leaves out: the provenance of the writing process (package
-versions, source commit, interpreter, host, time of writing), which differs between two writes of
-the same content (another checkout, a resumed run on an upgraded install) without changing it."""
+versions, source commit, interpreter, host, time of writing, the dataset folder a file was imported
+from), which differs between two writes of the same content (another checkout, a resumed run on an
+upgraded install, an export imported back) without changing it."""
 _JSON_ATTRS = frozenset({"env_config", "expert_config", "phase_names", "env_args"})
 """Attributes holding JSON text: hashed by their decoded value (key order and spacing do not count)."""
 
@@ -355,8 +364,9 @@ def content_hash(path: str | Path) -> str:
     ``seed``, ``hole_position``, ``outcome``, ``peak_force`` and ``num_samples``; any attribute a
     later writer adds. Only :data:`HASH_EXCLUDED_ATTRS` at the root (``pih_version``,
     ``mujoco_version``, ``torch_version``, ``git_commit``, ``python``, ``machine``,
-    ``created_at``) are left out. Values are hashed, not bytes: compression, chunking, HDF5 layout,
-    string storage (fixed or variable length) and the key order of JSON attributes do not count.
+    ``created_at``, ``imported_from``) are left out. Values are hashed, not bytes: compression,
+    chunking, HDF5 layout, string storage (fixed or variable length) and the key order of JSON
+    attributes do not count.
     Two collections with the same settings hash equal at any worker count and after a resume;
     used to check determinism and resume.
     """
