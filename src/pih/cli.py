@@ -13,8 +13,10 @@ import importlib
 import sys
 import traceback
 
-COMMANDS = ("collect", "train", "eval", "reproduce", "export", "doctor", "pretrain")
-"""Subcommand modules under ``pih.commands``; a command is one module and one entry here."""
+COMMANDS = ("collect", "train", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
+            "pretrain")
+"""Subcommand modules under ``pih.commands``; a command is one module and one entry here (``export_dataset``
+registers ``pih export-dataset``)."""
 
 RESUMABLE = ("collect", "train")
 """Commands that continue an interrupted run with ``--resume`` (``reproduce`` resumes by rerunning)."""

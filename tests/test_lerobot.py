@@ -1,0 +1,428 @@
+"""``pih export-dataset`` / ``pih import-dataset --format lerobot``: the LeRobotDataset v3.0 layout.
+
+The export is read back here with pyarrow and PyAV only (no pih reader): its files, info.json,
+every low-dimensional value (exact), every frame (lossless: per-pixel error 0), every index and
+timestamp, the statistics and the episodes metadata. Importing it gives back the demonstration
+file it came from (same content hash), also when the episodes spread over several files and
+chunks. The importer is also tested on a dataset built here with pyarrow and PyAV directly (two
+video files, one lossy with B-frames and a long GOP), and on bad input through :func:`pih.cli.main`.
+
+The source is the session's real collection (tests/conftest.py) with ``demo_9`` marked as a
+failed demo and taken out of its mask, so the export has a demo in no split.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import h5py
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pih.cli import main
+from pih.data.hdf5 import content_hash, open_demos
+from pih.data.schema import SPLITS
+from pih.data.splits import split_demos
+
+FPS = 20
+TASK = "insert the peg into the hole"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+WRIST = "observation.images.wrist"
+VIDEO_COLUMNS = [f"videos/{WRIST}/{f}" for f in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
+FAILED = "demo_9"
+
+
+# ------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def demos(real_demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real demos with demo_9 turned into a failed demo (outcome force_abort, in no mask)."""
+    path = tmp_path_factory.mktemp("lerobot-demos") / "demos.hdf5"
+    shutil.copyfile(real_demos, path)
+    path.chmod(0o644)
+    with h5py.File(path, "a") as f:
+        f[f"data/{FAILED}"].attrs["outcome"] = "force_abort"
+        for split in SPLITS:
+            names = [n for n in f[f"mask/{split}"][()] if n.decode() != FAILED]
+            del f[f"mask/{split}"]
+            f.create_dataset(f"mask/{split}", data=np.array(names, dtype="S16"), shape=(len(names),))
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("lerobot-export") / "ds"
+    assert main(["export-dataset", "--data", str(demos), "--format", "lerobot", "--out", str(out),
+                 "--repo-id", "pih/test-demos", "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def source(demos: Path) -> dict:
+    """What the export must hold: every demo's arrays and attributes, and the masks."""
+    with open_demos(demos) as d:
+        masks = {s: d.split(s) for s in SPLITS}
+        return {"episodes": {n: d.episode(n) for n in d.demos}, "masks": masks,
+                "order": [n for s in SPLITS for n in masks[s]] + [FAILED]}
+
+
+def _info(root: Path) -> dict:
+    return json.loads((root / "meta/info.json").read_text())
+
+
+def _episodes(root: Path) -> list[dict]:
+    return pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+
+
+def _data(root: Path) -> pa.Table:
+    return pa.concat_tables(pq.read_table(p) for p in sorted((root / "data").glob("*/*.parquet")))
+
+
+def _decode(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame (N, H, W, 3) of a video in presentation order and its time (N,) s."""
+    with av.open(str(path)) as container:
+        frames = [(f.time, f.to_ndarray(format="rgb24")) for f in container.decode(video=0)]
+    frames.sort(key=lambda f: f[0])
+    return np.array([t for t, _ in frames]), np.stack([im for _, im in frames])
+
+
+def _matrix(table: pa.Table, key: str) -> np.ndarray:
+    return np.stack(table[key].to_numpy(zero_copy_only=False))
+
+
+# ------------------------------------------------------------------ the export, read back
+def test_export_writes_the_v3_layout_and_info(exported: Path, source: dict) -> None:
+    files = sorted(str(p.relative_to(exported)) for p in exported.rglob("*") if p.is_file())
+    assert files == ["README.md", "data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                     "meta/info.json", "meta/stats.json", "meta/tasks.parquet",
+                     f"videos/{WRIST}/chunk-000/file-000.mp4"]
+    info = _info(exported)
+    sizes = {s: len(source["masks"][s]) for s in SPLITS}
+    frames = sum(e.num_samples for e in source["episodes"].values())
+    assert {k: info[k] for k in ("codebase_version", "fps", "total_episodes", "total_frames", "total_tasks",
+                                 "chunks_size", "data_path", "video_path")} == {
+        "codebase_version": "v3.0", "fps": FPS, "total_episodes": 10, "total_frames": frames, "total_tasks": 1,
+        "chunks_size": 1000, "data_path": DATA_PATH, "video_path": VIDEO_PATH}
+    assert sum(sizes.values()) == 9
+    a, b = sizes["train"], sizes["train"] + sizes["valid"]
+    assert info["splits"] == {"train": f"0:{a}", "valid": f"{a}:{b}", "test": f"{b}:9"}
+    features = info["features"]
+    assert list(features) == ["observation.state", "observation.force", WRIST, "action", "phase", "next.reward",
+                              "next.done", "timestamp", "frame_index", "episode_index", "index", "task_index"]
+    assert features["observation.state"] == {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]}
+    assert features["observation.force"] == {"dtype": "float32", "shape": [6],
+                                             "names": ["fx", "fy", "fz", "tx", "ty", "tz"]}
+    assert features["action"] == {"dtype": "float32", "shape": [3], "names": ["dx", "dy", "dz"]}
+    assert features["phase"] == {"dtype": "int64", "shape": [1], "names": None}
+    assert features["next.done"] == {"dtype": "bool", "shape": [1], "names": None}
+    assert features["timestamp"] == {"dtype": "float32", "shape": [1], "names": None}
+    assert features[WRIST] == {"dtype": "video", "shape": [60, 60, 3], "names": ["height", "width", "channels"],
+                               "info": {"video.height": 60, "video.width": 60, "video.codec": "h264",
+                                        "video.pix_fmt": "gbrp", "video.is_depth_map": False, "video.fps": FPS,
+                                        "video.channels": 3, "has_audio": False}}
+    assert info["pih"]["repo_id"] == "pih/test-demos"
+    assert info["pih"]["phase_names"] == ["approach", "align", "insert"]
+    assert info["pih"]["source"]["attrs"]["pih_format"] == "pih-demos"
+
+
+def test_episodes_are_ordered_by_split_with_outcome_split_and_tasks(exported: Path, source: dict) -> None:
+    rows = _episodes(exported)
+    assert [r["episode_index"] for r in rows] == list(range(10))
+    assert [r["pih/demo"] for r in rows] == source["order"]
+    split_of = {n: s for s, names in source["masks"].items() for n in names}
+    assert [r["split"] for r in rows] == [split_of.get(n) for n in source["order"]]
+    assert rows[-1]["split"] is None and rows[-1]["outcome"] == "force_abort"
+    assert [r["outcome"] for r in rows[:-1]] == ["full"] * 9
+    for row in rows:
+        episode = source["episodes"][row["pih/demo"]]
+        assert row["tasks"] == [TASK]
+        assert row["pih/seed"] == episode.seed
+        assert row["pih/hole_position"] == episode.hole_position.tolist()
+        assert row["pih/peak_force"] == episode.peak_force
+        assert (row["meta/episodes/chunk_index"], row["meta/episodes/file_index"]) == (0, 0)
+    tasks = pq.read_table(exported / "meta/tasks.parquet")
+    assert tasks.to_pydict() == {"task_index": [0], "__index_level_0__": [TASK]}
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
+
+
+def test_every_low_dim_value_index_and_timestamp_is_exact(exported: Path, source: dict) -> None:
+    data, rows = _data(exported), _episodes(exported)
+    assert data["index"].to_pylist() == list(range(len(data)))
+    end = 0
+    for e, row in enumerate(rows):
+        episode = source["episodes"][row["pih/demo"]]
+        t = episode.num_samples
+        assert (row["dataset_from_index"], row["dataset_to_index"], row["length"]) == (end, end + t, t)
+        assert (row["data/chunk_index"], row["data/file_index"]) == (0, 0)
+        frames = data.slice(end, t)
+        for key, expected in (("observation.state", episode.ee), ("observation.force", episode.ft),
+                              ("action", episode.actions)):
+            values = _matrix(frames, key)
+            assert values.dtype == np.float32 and np.array_equal(values, expected), (e, key)
+        assert np.array_equal(frames["phase"].to_numpy(), episode.phase)
+        assert np.array_equal(frames["next.reward"].to_numpy(), episode.rewards)
+        assert frames["next.done"].to_pylist() == episode.dones.astype(bool).tolist()
+        assert frames["episode_index"].to_pylist() == [e] * t
+        assert frames["frame_index"].to_pylist() == list(range(t))
+        assert frames["task_index"].to_pylist() == [0] * t
+        assert frames["timestamp"].type == pa.float32()
+        assert np.array_equal(frames["timestamp"].to_numpy(), (np.arange(t) / FPS).astype(np.float32))
+        assert row[VIDEO_COLUMNS[0]] == 0 and row[VIDEO_COLUMNS[1]] == 0
+        assert row[VIDEO_COLUMNS[2]] == pytest.approx(end / FPS, abs=1e-12)
+        assert row[VIDEO_COLUMNS[3]] == pytest.approx((end + t) / FPS, abs=1e-12)
+        end += t
+    assert end == len(data) == _info(exported)["total_frames"]
+
+
+def test_every_frame_is_lossless(exported: Path, source: dict) -> None:
+    """Decoded by PyAV alone: per-pixel error 0 (the bound pih.data.lerobot.video states), frame
+    ``k`` of the file at ``k / fps`` s, and each episode's frames inside its [from, to) timestamps."""
+    from pih.data.lerobot.video import MAX_PIXEL_ERROR
+
+    times, frames = _decode(exported / VIDEO_PATH.format(video_key=WRIST, chunk_index=0, file_index=0))
+    assert len(frames) == _info(exported)["total_frames"]
+    assert np.allclose(times, np.arange(len(times)) / FPS, atol=1e-4, rtol=0)
+    worst = 0
+    for row in _episodes(exported):
+        inside = (times >= row[VIDEO_COLUMNS[2]] - 1e-4) & (times < row[VIDEO_COLUMNS[3]] - 1e-4)
+        expected = source["episodes"][row["pih/demo"]].image
+        assert inside.sum() == len(expected)
+        worst = max(worst, int(np.abs(frames[inside].astype(int) - expected).max()))
+    assert worst == MAX_PIXEL_ERROR == 0
+
+
+def test_stats_are_the_statistics_of_every_frame(exported: Path, source: dict) -> None:
+    stats = json.loads((exported / "meta/stats.json").read_text())
+    assert set(stats) == set(_info(exported)["features"])
+    episodes = [source["episodes"][n] for n in source["order"]]
+    ft = np.concatenate([e.ft for e in episodes]).astype(np.float64)
+    quantiles = {"q01": 0.01, "q10": 0.1, "q50": 0.5, "q90": 0.9, "q99": 0.99}
+    expected = {"min": ft.min(0), "max": ft.max(0), "mean": ft.mean(0), "std": ft.std(0),
+                **{k: np.quantile(ft, q, axis=0) for k, q in quantiles.items()}}
+    assert set(stats["observation.force"]) == set(expected) | {"count"}
+    assert stats["observation.force"]["count"] == [len(ft)]
+    for key, value in expected.items():
+        np.testing.assert_allclose(stats["observation.force"][key], value, rtol=1e-12, atol=1e-15, err_msg=key)
+    levels = np.concatenate([e.image for e in episodes]).reshape(-1, 3).astype(np.int64)
+    pixels = levels / 255
+    image = stats[WRIST]
+    assert np.array(image["mean"]).shape == (3, 1, 1) and image["count"] == [len(ft)]
+    np.testing.assert_allclose(np.array(image["mean"]).ravel(), levels.sum(0) / len(levels) / 255, rtol=1e-15)
+    np.testing.assert_allclose(np.array(image["std"]).ravel(), pixels.std(0), rtol=1e-9)
+    np.testing.assert_allclose(np.array(image["min"]).ravel(), pixels.min(0), rtol=0)
+    for key, q in quantiles.items():
+        np.testing.assert_allclose(np.array(image[key]).ravel(), np.quantile(pixels, q, axis=0), rtol=1e-12,
+                                   err_msg=key)
+    first = _episodes(exported)[0]
+    ee = source["episodes"][first["pih/demo"]].ee.astype(np.float64)
+    np.testing.assert_array_equal(first["stats/observation.state/max"], ee.max(0))
+    assert first["stats/observation.state/count"] == [len(ee)]
+
+
+def test_import_gives_back_the_exported_file(exported: Path, demos: Path, tmp_path: Path) -> None:
+    out = tmp_path / "back.hdf5"
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(exported), "--out", str(out),
+                 "--no-progress"]) == 0
+    assert content_hash(out) == content_hash(demos)
+    with open_demos(out) as back, open_demos(demos) as original:
+        assert {s: back.split(s) for s in SPLITS} == {s: original.split(s) for s in SPLITS}
+        assert back.outcome(FAILED) == "force_abort"
+        for key, value in original.episode(FAILED).arrays().items():
+            assert np.array_equal(back.array(FAILED, key), value), key
+        assert json.loads(back.attrs["imported_from"])["path"] == str(exported.resolve())
+
+
+def test_episodes_spread_over_files_and_chunks_round_trip(demos: Path, tmp_path: Path) -> None:
+    """With tiny file limits every episode gets a file of its own, four files to a chunk."""
+    from pih.data.lerobot.reader import import_lerobot
+    from pih.data.lerobot.writer import FileLimits, export_lerobot
+
+    out = tmp_path / "ds"
+    summary = export_lerobot(demos, out, limits=FileLimits(data_mb=1e-9, video_mb=1e-9, chunks_size=4), progress=False)
+    assert (summary.data_files, summary.video_files) == (10, 10)
+    places = [divmod(e, 4) for e in range(10)]
+    assert sorted(str(p.relative_to(out)) for p in (out / "data").rglob("*.parquet")) == [
+        DATA_PATH.format(chunk_index=c, file_index=f) for c, f in places]
+    assert len(list((out / "videos" / WRIST).glob("chunk-*/file-*.mp4"))) == 10
+    for e, row in enumerate(_episodes(out)):
+        assert (row["data/chunk_index"], row["data/file_index"]) == places[e]
+        assert (row[VIDEO_COLUMNS[0]], row[VIDEO_COLUMNS[1]], row[VIDEO_COLUMNS[2]]) == (*places[e], 0.0)
+        assert row[VIDEO_COLUMNS[3]] == pytest.approx(row["length"] / FPS, abs=1e-12)
+        frames = pq.read_table(out / DATA_PATH.format(chunk_index=places[e][0], file_index=places[e][1]))
+        assert frames["index"].to_pylist() == list(range(row["dataset_from_index"], row["dataset_to_index"]))
+    back = tmp_path / "back.hdf5"
+    import_lerobot(out, back, progress=False)
+    assert content_hash(back) == content_hash(demos)
+
+
+# ------------------------------------------------------------------ a dataset pih did not write
+LENGTHS = (4, 6, 5, 3, 7)
+SIZE = 32
+FILES = ((0, 1, 2), (3, 4))
+"""Episodes per video file: file-000 lossless, file-001 lossy H.264 with B-frames and one keyframe."""
+
+
+def _foreign(root: Path, fps: int = FPS) -> dict:
+    """A LeRobotDataset v3.0 written here with pyarrow and PyAV as LeRobot lays it out (no phase,
+    outcome, split or pih columns; an extra feature pih ignores); returns what it holds."""
+    rng = np.random.default_rng(7)
+    t = sum(LENGTHS)
+    values = {"observation.state": rng.normal(size=(t, 3)).astype(np.float32),
+              "observation.force": rng.normal(size=(t, 6)).astype(np.float32),
+              "action": rng.normal(size=(t, 3)).astype(np.float32) * 1e-3,
+              "observation.velocity": rng.normal(size=(t, 2)).astype(np.float32)}
+    images = rng.integers(0, 256, size=(t, SIZE, SIZE, 3), dtype=np.uint8)
+    starts = np.concatenate([[0], np.cumsum(LENGTHS)])
+    episode = np.repeat(np.arange(len(LENGTHS)), LENGTHS)
+    frame = np.concatenate([np.arange(n) for n in LENGTHS])
+    columns = {k: pa.FixedSizeListArray.from_arrays(pa.array(v.ravel()), v.shape[1]) for k, v in values.items()}
+    columns |= {"timestamp": pa.array((frame / fps).astype(np.float32)), "frame_index": pa.array(frame),
+                "episode_index": pa.array(episode), "index": pa.array(np.arange(t)),
+                "task_index": pa.array(np.zeros(t, dtype=np.int64))}
+    (root / "data/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.table(columns), root / "data/chunk-000/file-000.parquet")
+    decoded = []
+    video_rows = []
+    for file, members in enumerate(FILES):
+        path = root / VIDEO_PATH.format(video_key=WRIST, chunk_index=0, file_index=file)
+        rows = np.concatenate([np.arange(starts[e], starts[e + 1]) for e in members])
+        _encode(path, images[rows], fps, lossless=file == 0)
+        decoded.append(_decode(path)[1])
+        offset = 0
+        for e in members:
+            video_rows.append({VIDEO_COLUMNS[0]: 0, VIDEO_COLUMNS[1]: file, VIDEO_COLUMNS[2]: offset / fps,
+                               VIDEO_COLUMNS[3]: (offset + LENGTHS[e]) / fps})
+            offset += LENGTHS[e]
+    meta = [{"episode_index": e, "tasks": ["pick"], "length": n, "data/chunk_index": 0, "data/file_index": 0,
+             "dataset_from_index": int(starts[e]), "dataset_to_index": int(starts[e + 1]), **video_rows[e],
+             "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0} for e, n in enumerate(LENGTHS)]
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(meta), root / "meta/episodes/chunk-000/file-000.parquet")
+    vector = {k: {"dtype": "float32", "shape": [v.shape[1]], "names": None} for k, v in values.items()}
+    info = {"codebase_version": "v3.0", "robot_type": "so100", "total_episodes": len(LENGTHS), "total_frames": t,
+            "total_tasks": 1, "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{len(LENGTHS)}"},
+            "data_path": DATA_PATH, "video_path": VIDEO_PATH,
+            "features": {**vector, WRIST: {"dtype": "video", "shape": [SIZE, SIZE, 3],
+                                           "names": ["height", "width", "channels"], "info": {}},
+                         **{k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+                            for k in columns if k not in vector}}}
+    (root / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return {"values": values, "images": images, "decoded": np.concatenate(decoded), "starts": starts}
+
+
+def _encode(path: Path, frames: np.ndarray, fps: int, lossless: bool) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w", format="mp4") as container:
+        if lossless:
+            stream = container.add_stream("libx264rgb", rate=fps, options={"qp": "0"})
+            stream.pix_fmt = "rgb24"
+        else:
+            stream = container.add_stream("libx264", rate=fps, options={"crf": "23", "bf": "2"})
+            stream.pix_fmt = "yuv420p"
+        stream.width = stream.height = SIZE
+        for k, image in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            frame.pts, frame.time_base = k, Fraction(1, fps)
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+
+
+@pytest.fixture(scope="module")
+def foreign(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("foreign") / "ds"
+    return root, _foreign(root)
+
+
+def test_import_reads_a_dataset_built_without_pih(foreign: tuple[Path, dict], tmp_path: Path) -> None:
+    root, built = foreign
+    out = tmp_path / "demos.hdf5"
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(root), "--out", str(out), "--seed", "3",
+                 "--no-progress"]) == 0
+    names = [f"demo_{e}" for e in range(len(LENGTHS))]
+    with open_demos(out) as demos:
+        assert demos.demos == names
+        assert demos.env_config.scene.image_size == SIZE
+        assert demos.attrs["hole"] == "unknown" and demos.attrs["seed"] == 3
+        assert {s: demos.split(s) for s in SPLITS} == split_demos(names, 3)
+        for e, name in enumerate(names):
+            rows = slice(built["starts"][e], built["starts"][e + 1])
+            episode = demos.episode(name)
+            assert np.array_equal(episode.ee, built["values"]["observation.state"][rows])
+            assert np.array_equal(episode.ft, built["values"]["observation.force"][rows])
+            assert np.array_equal(episode.actions, built["values"]["action"][rows])
+            assert np.array_equal(episode.image, built["decoded"][rows]), e  # the frames PyAV decodes, in order
+            if e in FILES[0]:
+                assert np.array_equal(episode.image, built["images"][rows])  # lossless file: the source frames
+            assert episode.outcome == "full" and episode.seed == -1 and np.isnan(episode.hole_position).all()
+            assert episode.phase.tolist() == [0] * LENGTHS[e] and episode.rewards.tolist() == [0.0] * LENGTHS[e]
+            assert episode.dones.tolist() == [0] * (LENGTHS[e] - 1) + [1]
+
+
+# ------------------------------------------------------------------ bad input
+def _edit_info(root: Path, edit) -> None:
+    info = _info(root)
+    edit(info)
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+BAD = {
+    "missing key": (lambda i: i["features"].pop("observation.force"), [], "no feature observation.force"),
+    "wrong shape": (lambda i: i["features"]["observation.state"].update(shape=[7]), [],
+                    "observation.state is float32 of shape [7]"),
+    "no video key": (None, ["--image-key", "observation.images.top"], "no video feature observation.images.top"),
+    "old format": (lambda i: i.update(codebase_version="v2.1"), [], "codebase_version 'v2.1'"),
+    "other fps": (lambda i: i.update(fps=30), [], "at 30 fps"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_dataset_is_one_line_and_exit_status_2(case: str, foreign: tuple[Path, dict], tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture) -> None:
+    edit, extra, message = BAD[case]
+    root = tmp_path / "ds"
+    shutil.copytree(foreign[0], root)
+    if edit is not None:
+        _edit_info(root, edit)
+    out = tmp_path / "out" / "demos.hdf5"
+    capsys.readouterr()
+    status = main(["import-dataset", "--format", "lerobot", "--data", str(root), "--out", str(out), *extra,
+                   "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and err.startswith("pih import-dataset: error: ") and message in err, err
+    assert not out.exists() and (not out.parent.exists() or not any(out.parent.iterdir()))
+
+
+@pytest.mark.parametrize("command", ["import-dataset", "export-dataset"])
+def test_an_existing_out_is_never_overwritten(command: str, demos: Path, foreign: tuple[Path, dict],
+                                              tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    if command == "import-dataset":
+        data, out = foreign[0], tmp_path / "demos.hdf5"
+        out.write_bytes(b"keep me")
+    else:
+        data, out = demos, tmp_path / "ds"
+        out.mkdir()
+        (out / "keep.txt").write_bytes(b"keep me")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    capsys.readouterr()
+    status = main([command, "--format", "lerobot", "--data", str(data), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and "already exists" in err and err.startswith(f"pih {command}: error: ")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (out if command == "import-dataset" else out / "keep.txt").read_bytes() == b"keep me"
+
+
+def test_a_folder_that_is_not_a_dataset_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    capsys.readouterr()
+    status = main(["import-dataset", "--data", str(tmp_path), "--out", str(tmp_path / "d.hdf5"), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert err == f"pih import-dataset: error: {tmp_path} is not a LeRobot dataset: it has no meta/info.json"
+    assert not (tmp_path / "d.hdf5").exists()
