@@ -27,10 +27,13 @@ from pih.study.paper_table import TABLE2
 PIH = [sys.executable, "-m", "pih.cli"]
 
 
-def _reproduce(out: Path, *extra: str, check: bool = True, cache: Path | None = None) -> subprocess.CompletedProcess:
-    """``pih reproduce --preset smoke`` into ``out``; with ``cache``, a cache folder of its own."""
+def _reproduce(out: Path, *extra: str, check: bool = True, cache: Path | None = None,
+               workers: str | None = "2") -> subprocess.CompletedProcess:
+    """``pih reproduce --preset smoke`` into ``out``; with ``cache``, a cache folder of its own;
+    ``workers`` None leaves the parallel width to the executor."""
     env = None if cache is None else {**os.environ, "PIH_CACHE_DIR": str(cache)}
-    proc = subprocess.run([*PIH, "reproduce", "--preset", "smoke", "--out", str(out), "--workers", "2",
+    width = [] if workers is None else ["--workers", workers]
+    proc = subprocess.run([*PIH, "reproduce", "--preset", "smoke", "--out", str(out), *width,
                            "--no-progress", *extra], capture_output=True, text=True, timeout=900, env=env)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -334,6 +337,83 @@ def test_ray_cluster_of_two_one_cpu_nodes_finishes_the_study(study, tmp_path: Pa
     for net in _results(root)["networks"]:
         assert net == local[net["network_id"]], net["network_id"]
     _drop_runs(root)
+
+
+@pytest.mark.slow
+def test_a_node_lost_mid_study_keeps_finished_work_and_the_rerun_resumes(study, tmp_path: Path) -> None:
+    """Three 1-CPU nodes, no --workers: the study runs three tasks at once. One node is removed
+    (its raylet and workers killed) while a task runs on it: the study stops with one line saying
+    the finished work is kept; rerun on the cluster (now with a 2-CPU node added: 4 CPUs) it keeps
+    every task finished before, runs at the cluster's new width and gives the local results."""
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    _, results = study
+    root = tmp_path / "lost"
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    cluster.add_node(num_cpus=1)
+    doomed = cluster.add_node(num_cpus=1)
+    try:
+        cluster.wait_for_nodes()
+        args = ["--executor", "ray", "--ray-address", cluster.address, "--networks", "2.4,1.3"]
+        first = subprocess.Popen([*PIH, "reproduce", "--preset", "smoke", "--out", str(root), "--no-progress", *args],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        before = _wait_for_a_task_on(root, doomed.node_id, first)
+        cluster.remove_node(doomed)
+        err = first.communicate(timeout=300)[1].strip().splitlines()
+        assert first.returncode == 2, err
+        assert len(err) == 1 and "Ray cluster" in err[0] and "rerun the same command to resume" in err[0], err
+        cluster.add_node(num_cpus=2)
+        cluster.wait_for_nodes()
+        _reproduce(root, *args, workers=None)
+    finally:
+        cluster.shutdown()
+    after = _markers(root)
+    assert before and all(after[name] == marker for name, marker in before.items()), "finished work was redone"
+    assert len(after) > len(before)
+    timing = json.loads((root / "results.json").read_text())["timing"]
+    assert timing["executor"] == "ray" and timing["workers"] == 4  # the cluster's CPUs, not this machine's cores
+    local = {n["network_id"]: n for n in results["networks"]}
+    for net in _results(root)["networks"]:
+        assert net == local[net["network_id"]], net["network_id"]
+    _drop_runs(root)
+
+
+def _wait_for_a_task_on(root: Path, node_id: str, proc: subprocess.Popen, timeout: float = 300) -> dict[str, dict]:
+    """Wait until a task runs on Ray node ``node_id`` after at least one training finished; returns
+    the done markers then."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the study ended before a task ran on the node: {proc.stderr.read()[-2000:]}"
+        running = []
+        for path in (root / ".tasks").glob("*.started.json"):
+            try:
+                running.append(json.loads(path.read_text()).get("node", ""))
+            except (FileNotFoundError, json.JSONDecodeError):
+                continue
+        done = _markers(root) if any((root / ".tasks").glob("train*.json")) else {}
+        if any(n.startswith(f"ray:{node_id}/") for n in running) and any(m["kind"] == "train" for m in done.values()):
+            return done
+        time.sleep(0.1)
+    raise AssertionError("no task started on the node in time")
+
+
+def test_a_ray_cluster_without_cpus_fails_at_once_naming_the_resource(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    try:
+        cluster.wait_for_nodes()
+        start = time.monotonic()
+        proc = _reproduce(tmp_path / "none", "--executor", "ray", "--ray-address", cluster.address, check=False)
+        seconds = time.monotonic() - start
+    finally:
+        cluster.shutdown()
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, proc.stderr[-2000:]
+    assert "task collect needs CPU=" in err[0] and "no live node of the Ray cluster has it" in err[0], err
+    assert seconds < 120, "it must not wait for a node that never comes"
 
 
 def test_largest_node_cpus_reads_live_nodes_only() -> None:

@@ -11,9 +11,11 @@ thread count, so results do not depend on which executor or worker ran it.
 - :class:`LocalExecutor`: ``workers`` spawned processes (OpenGL contexts do not survive
   ``fork``), reused across tasks so torch is imported once per worker; each dies with the main
   process (``PR_SET_PDEATHSIG``), so a killed ``pih reproduce`` leaves no orphan writing files.
-- :class:`RayExecutor`: ``ray.init(address)`` (a local Ray instance when no address is given); an
-  exclusive task asks for ``workers`` CPUs, others for one. The study folder must be on a file
-  system every Ray node sees.
+- :class:`RayExecutor`: ``ray.init(address)`` (a local Ray instance when no address is given); the
+  parallel width is the cluster's CPUs (unless ``--workers`` sets it), an exclusive task asks for
+  at most the largest node's CPUs, others for one; a task no live node can run fails at once,
+  naming the resource, and a task lost with its node or worker fails with one line (finished
+  tasks are kept; the rerun resumes). The study folder must be on a file system every Ray node sees.
 
 On a failed task no new task starts, the running ones finish (their work is kept), and the error
 is raised: a :class:`PihError` names the task; anything else keeps its traceback.
@@ -38,6 +40,10 @@ EXECUTORS = ("local", "ray")
 
 class Backend(Protocol):
     """Starts task runs and reports finished ones."""
+
+    def width(self, requested: int | None, default: int) -> int:
+        """How many tasks run at once: ``requested`` (``--workers``) when given, else what the
+        backend has (a Ray cluster: its CPUs; a local pool: ``default``, this machine's cores)."""
 
     def submit(self, run: TaskRun) -> Any:
         """Start ``run``; returns a handle."""
@@ -144,6 +150,10 @@ class LocalExecutor:
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                          initializer=_init_local_worker, initargs=(os.getpid(),))
 
+    def width(self, requested: int | None, default: int) -> int:
+        """Tasks run at once: the pool's size."""
+        return self.workers
+
     def submit(self, run: TaskRun) -> Future:
         return self._pool.submit(execute, replace(run, executor="local"))
 
@@ -185,12 +195,20 @@ class RayExecutor:
         if self._started:
             ray.init(**_ray_init_args(workers, address))
         self._remote = ray.remote(max_retries=0)(execute)
-        self.node_cpus = largest_node_cpus(ray.nodes())
+        nodes = ray.nodes()
+        self.node_cpus = largest_node_cpus(nodes)
         """CPUs of the cluster's largest live node: an exclusive task asks for at most that many
         (asking for more than any node has leaves a Ray task pending forever, without an error)."""
+        self.cluster_cpus = sum(node_cpus(n) for n in nodes if n.get("Alive", True))
+        """CPUs of every live node together: the study's parallel width unless ``--workers`` sets it."""
+
+    def width(self, requested: int | None, default: int) -> int:
+        """Tasks run at once: ``requested``, else the cluster's CPUs (a local instance: ``default``)."""
+        return requested or self.cluster_cpus or default
 
     def submit(self, run: TaskRun) -> Any:
         cores = max(1, min(run.cores, self.node_cpus or run.cores))
+        check_schedulable(run.task.name, {"CPU": cores}, self._ray.nodes())
         return self._remote.options(num_cpus=cores).remote(replace(run, executor="ray", cores=cores))
 
     def wait_any(self, handles: list[Any]) -> list[tuple[Any, dict | None, BaseException | None]]:
@@ -200,7 +218,7 @@ class RayExecutor:
             try:
                 out.append((ref, self._ray.get(ref), None))
             except Exception as exc:  # noqa: BLE001 - Ray wraps the task's exception
-                out.append((ref, None, _unwrap_ray_error(exc)))
+                out.append((ref, None, _explain_ray_error(exc)))
         return out
 
     def close(self, abort: bool = False) -> None:
@@ -208,10 +226,31 @@ class RayExecutor:
             self._ray.shutdown()
 
 
+def node_cpus(node: dict) -> int:
+    """The CPU count one entry of ``ray.nodes()`` reports."""
+    return int(node.get("Resources", {}).get("CPU", 0))
+
+
 def largest_node_cpus(nodes: list[dict]) -> int:
     """The CPU count of the largest live node in ``ray.nodes()`` (0 when none reports CPUs)."""
-    counts = [int(n.get("Resources", {}).get("CPU", 0)) for n in nodes if n.get("Alive", True)]
-    return max(counts, default=0)
+    return max((node_cpus(n) for n in nodes if n.get("Alive", True)), default=0)
+
+
+def check_schedulable(task: str, request: dict[str, float], nodes: list[dict]) -> None:
+    """:class:`PihError` naming the resource when no live node of ``nodes`` (``ray.nodes()``)
+    has ``request`` (resource -> amount) whole: Ray would keep such a task pending forever."""
+    live = [n.get("Resources", {}) for n in nodes if n.get("Alive", True)]
+    if any(all(res.get(k, 0) >= v for k, v in request.items()) for res in live):
+        return
+    short = next(k for k, v in request.items() if not any(res.get(k, 0) >= v for res in live))
+    have = max((res.get(short, 0) for res in live), default=0)
+    raise PihError(f"task {task} needs {short}={request[short]:g} on one node, but no live node of the Ray cluster "
+                   f"has it (largest: {have:g} {short}, {len(live)} live node(s)); add such a node or use --executor local")
+
+
+LOST = ("NodeDiedError", "WorkerCrashedError", "LocalRayletDiedError", "ObjectLostError", "OwnerDiedError",
+        "TaskUnschedulableError", "RaySystemError")
+"""Ray errors that mean the task's node or worker went away, not that the task failed."""
 
 
 def _ray_init_args(workers: int, address: str | None) -> dict:
@@ -223,7 +262,13 @@ def _ray_init_args(workers: int, address: str | None) -> dict:
     return args
 
 
-def _unwrap_ray_error(exc: BaseException) -> BaseException:
+def _explain_ray_error(exc: BaseException) -> BaseException:
+    """The task's own exception out of Ray's wrapper; a lost node or worker as one line that says
+    the finished work is kept."""
+    if type(exc).__name__ in LOST:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        return PihError(f"lost on the Ray cluster ({type(exc).__name__}: {first[:160]}); finished tasks are kept, "
+                        "rerun the same command to resume")
     cause = getattr(exc, "cause", None)
     return cause if isinstance(cause, BaseException) else exc
 

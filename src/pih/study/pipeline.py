@@ -107,7 +107,7 @@ def reproduce(settings: StudySettings, options: Options) -> StudyRun:
                                          "tasks": len(graph.tasks)})
         _announce(root, p, options.progress)
         if p.todo:
-            _run(root, p, options, workers)
+            workers = _run(root, p, options, workers)
         rows = write_report(root, settings, graph, p, {
             "started_at": started_at.isoformat(timespec="seconds"), "wall_s": round(time.perf_counter() - start, 3),
             "executor": options.executor, "workers": workers,
@@ -126,10 +126,12 @@ def _announce(root: Path, p: Plan, progress: bool) -> None:
               f"(git commit differs); --force recomputes them", file=sys.stderr)
 
 
-def _run(root: Path, p: Plan, options: Options, workers: int) -> None:
+def _run(root: Path, p: Plan, options: Options, workers: int) -> int:
+    """Run the plan's tasks; returns the parallel width used (a Ray cluster's CPUs unless --workers)."""
     from tqdm import tqdm
 
     backend = make_executor(options.executor, workers, options.address)
+    workers = backend.width(options.workers or None, workers)
     bar = tqdm(total=len(p.todo), desc="reproduce", unit="task", file=sys.stderr, disable=not options.progress,
                dynamic_ncols=True)
     active: set[str] = set()
@@ -149,6 +151,7 @@ def _run(root: Path, p: Plan, options: Options, workers: int) -> None:
         backend.close(abort=True)
         raise
     backend.close()
+    return workers
 
 
 # ---------------------------------------------------------------------------------------- report

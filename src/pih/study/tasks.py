@@ -8,7 +8,7 @@ of nothing else.
 Store (under the study root, ``results/`` by default)::
 
     .tasks/<task>.json           done marker: key, deps' keys, the task's result; written last
-    .tasks/<task>.started.json   key of an attempt in progress (a crash leaves it behind)
+    .tasks/<task>.started.json   key and node of an attempt in progress (a crash leaves it behind)
     .tasks/<task>.lock           flock held while the task runs (released by the kernel on death)
     .tasks/log.jsonl             one JSON line per event (start, done, skip, fail)
     data/ runs/ evals/           the outputs, at fixed names the report reads
@@ -405,7 +405,7 @@ def execute(run: TaskRun) -> dict:
             store.log("skip", task.name, run.key)
             return store.read_marker(task.name) or {}
         resume = not run.force and store.started_key(task.name) == run.key
-        write_json(store.started(task.name), {"key": run.key, "time": _now()})
+        write_json(store.started(task.name), {"key": run.key, "time": _now(), "node": _node()})
         store.marker(task.name).unlink(missing_ok=True)  # the output is about to change under it
         store.log("start", task.name, run.key, resume=resume, cores=run.cores)
         limit_threads(run.cores)
