@@ -1,4 +1,4 @@
-"""Offscreen rendering of the wrist camera (and an outside view for videos).
+"""Offscreen rendering of the wrist camera (and outside views for videos and the report).
 
 Rendering is configured for 60x60 frames on a CPU: no shadows (``shadowsize=0``), no
 multisampling (``offsamples=0``), no reflections, an offscreen buffer no larger than needed
@@ -92,3 +92,24 @@ def wrist_camera(model: mujoco.MjModel, size: int) -> Camera:
 def outside_camera(model: mujoco.MjModel, size: int) -> Camera:
     """A third-person view of the platform for videos, ``size`` x ``size`` pixels."""
     return Camera(model, NAMES.outside_camera, size, size)
+
+
+class LookAtCamera(Camera):
+    """A free camera (not one of the model's) at ``distance`` m from a point it looks at, from
+    ``azimuth`` and ``elevation`` degrees (MuJoCo's free-camera angles: elevation < 0 looks down);
+    the point is set per frame with :meth:`look_at` (base frame, m). The report's close outside
+    view follows the hole wherever an episode put it; the model's own cameras are unchanged.
+    The model's offscreen buffer (``SceneConfig.render_buffer``) must be at least ``width`` and
+    ``height``."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, distance: float, azimuth: float,
+                 elevation: float) -> None:
+        self._renderer = make_renderer(model, height, width)
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self._camera.distance, self._camera.azimuth, self._camera.elevation = distance, azimuth, elevation
+        self._out = np.empty((height, width, 3), dtype=np.uint8)
+
+    def look_at(self, point: np.ndarray) -> None:
+        """Aim at ``point`` (3,), base frame, m."""
+        self._camera.lookat[:] = np.asarray(point, dtype=float)
