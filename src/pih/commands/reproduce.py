@@ -13,7 +13,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "reproduce", help="run the whole study and write Table 2 beside ours",
         description="Collect demonstrations (hole fixed), train EEf and the 21 networks (7 controllers x K = 1, 2, 3), "
                     "evaluate each (goal-independent ones with the hole randomised, ee-based ones at the training "
-                    "location and also randomised), and write table.md, table.csv, results.json and figures. "
+                    "location and also randomised), and write table.md, table.csv, results.json, figures and report.html "
+                    "(one self-contained page, episodes played back). "
                     "Finished work is cached by content: a rerun skips it, a changed setting reruns what depends on it.",
     )
     p.add_argument("--preset", default="paper", help="smoke, quick, paper or thorough (default paper)")

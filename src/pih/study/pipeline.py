@@ -5,7 +5,9 @@ Layout of a study folder (``--out``, ``results/`` by default)::
     study.json            the resolved settings of the last run
     results.json          every network: training summary and every episode of every evaluation
     table.md, table.csv   Table 2 beside ours (see :mod:`pih.study.report`)
-    figures/              success_by_controller.png, trajectories.png, loss_curves.png
+    report.html           one self-contained page: the table, the answers, the figures, and per row
+                          a success and a failure played back (:mod:`pih.study.report_html`)
+    figures/              success_by_controller.png, trajectories.png, loss_curves.png, ...
     data/demos.hdf5       the demonstrations
     runs/<ID>_<name>/     one run folder per network (``pih eval --checkpoint`` loads it), runs/eef
     evals/<run>.<hole>.json  the evaluation records
@@ -27,7 +29,7 @@ from typing import Any, Mapping, Sequence
 
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
-from pih.study import report
+from pih.study import report, report_html
 from pih.study.executors import Progress, check_executor, make_executor, run_plan
 from pih.study.paper_table import TABLE2
 from pih.study.presets import StudySettings
@@ -217,7 +219,7 @@ def study_answers(evals: report.Evals, settings: StudySettings) -> list:
 
 
 def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, timing: dict) -> list[report.Row]:
-    """results.json, table.md, table.csv and the figures, from what the tasks wrote."""
+    """results.json, table.md, table.csv, the figures and report.html, from what the tasks wrote."""
     evals, by_task, trajectories = collect_evals(root, graph)
     store = Store(root)
     markers = {n: store.read_marker(n) or {} for n in graph.tasks}
@@ -226,6 +228,8 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
     answered = study_answers(evals, settings)
     _write_tables(root, settings, rows, comps, answered)
     _write_figures(root, graph, rows, trajectories, evals)
+    provenance = _provenance()
+    page = _write_page(root, settings, rows, comps, answered, evals, provenance)
     results = {
         "format": RESULTS_FORMAT, "format_version": RESULTS_VERSION, "settings": settings.to_dict(),
         "data": markers.get("collect", {}).get("result"),
@@ -237,9 +241,10 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
                          "paper_full_mean": c.paper_full} for c in comps],
         "answers": [a.to_dict() for a in answered],
         "keys": p.keys,
-        "provenance": _provenance(),
+        "provenance": provenance,
         "timing": {**timing, "tasks": {n: m.get("duration_s") for n, m in markers.items() if m},
-                   "by_kind": time_by_kind(graph, markers), "ran": list(p.todo), "cached": list(p.done)},
+                   "by_kind": time_by_kind(graph, markers), "ran": list(p.todo), "cached": list(p.done),
+                   "report_html": page},
     }
     write_json(root / "results.json", results)
     return rows
@@ -263,13 +268,30 @@ def _networks(root: Path, graph: Graph, markers: Mapping[str, dict], by_task: Ma
     return out
 
 
+def _write_page(root: Path, settings: StudySettings, rows: Sequence[report.Row], comps: Sequence[report.Comparison],
+                answered: Sequence[Any], evals: report.Evals, provenance: Mapping[str, Any]) -> dict:
+    """report.html; its seconds, or the error that stopped it (the page must never cost the study
+    its results.json, written after it)."""
+    try:
+        return report_html.write_study_page(root, _title(settings), rows, comps, answered, evals,
+                                            report.default_notes(settings.episodes, settings.seeds),
+                                            settings.to_dict(), provenance)
+    except Exception as exc:  # noqa: BLE001  (reported on stderr and in results.json, never hidden)
+        message = f"{type(exc).__name__}: {exc}"
+        print(f"reproduce: warning: report.html not written ({message})", file=sys.stderr)
+        return {"error": message}
+
+
+def _title(settings: StudySettings) -> str:
+    return (f"Table 2 of the paper beside ours (preset {settings.preset}: {settings.demos} demos, "
+            f"{settings.episodes} insertions x {settings.seeds} seed(s) per network, encoder {settings.encoder_weights})")
+
+
 def _write_tables(root: Path, settings: StudySettings, rows: Sequence[report.Row],
                   comps: Sequence[report.Comparison], answered: Sequence[Any] = ()) -> None:
-    title = (f"Table 2 of the paper beside ours (preset {settings.preset}: {settings.demos} demos, "
-             f"{settings.episodes} insertions x {settings.seeds} seed(s) per network, encoder {settings.encoder_weights})")
     with atomic_path(root / "table.md") as tmp:
-        tmp.write_text(report.table_markdown(rows, comps, title, report.default_notes(settings.episodes, settings.seeds),
-                                             answered))
+        tmp.write_text(report.table_markdown(rows, comps, _title(settings),
+                                             report.default_notes(settings.episodes, settings.seeds), answered))
     with atomic_path(root / "table.csv") as tmp:
         tmp.write_text(report.table_csv(rows))
 
