@@ -108,6 +108,19 @@ def test_smoke_writes_runs_evaluations_and_figures(study) -> None:
     assert nets["2.1"]["train"]["best_epoch"] >= 1 and "train_seconds" not in nets["2.1"]["train"]
 
 
+def test_smoke_writes_a_self_contained_html_report(study) -> None:
+    """report.html has a row per network and plays every row back; the browser checks are
+    tests/test_report_html.py's."""
+    root, _ = study
+    text = (root / "report.html").read_text()
+    assert re.findall(r'<tr data-row="([^"]+)"', text) == [p.network_id for p in TABLE2] + ["eef", "expert"]
+    players, missing = text.count('<figure class="player'), text.count('<div class="missing')
+    assert players + missing == 2 * 23 and players >= 23  # every smoke episode is traced: one clip a row at least
+    assert "http://" not in text and "https://" not in text and 'src="data:image/png;base64,' in text
+    timing = json.loads((root / "results.json").read_text())["timing"]["report_html"]
+    assert 0 < timing["playback_s"] <= timing["total_s"] < 60
+
+
 def test_a_run_folder_is_loadable_by_pih_eval_and_reproduces_its_row(study, tmp_path: Path) -> None:
     root, results = study
     stored = next(n for n in results["networks"] if n["network_id"] == "2.4")["evals"]["random"]

@@ -1,0 +1,302 @@
+"""``report.html``: kinematic replay against the images the policy saw, the page's content, and the
+page in a real headless Chromium (loads from file:// with no console error and no request that
+leaves the page, a row per network, sorting, playback, a screenshot that is not blank).
+
+The study here is a small constructed one from real evaluations of the scripted expert (every
+episode traced): full insertions, failures (the expert cut off after a few steps), a row with no
+success, one with no failure and one whose traces were dropped. The screenshot is kept under
+pytest's tmp dir and copied to ``tests/artifacts/report_html.png`` (gitignored).
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+import urllib.parse
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from headless_browser import INSTALL_HINT, Browser, find_chromium
+from pih.study import playback, report, report_html
+
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+
+# ------------------------------------------------------------------ the constructed study
+def _merge(*records: dict) -> dict:
+    """One record holding the episodes of ``records``, renumbered in order."""
+    out = copy.deepcopy(records[0])
+    episodes = [e for r in records for e in copy.deepcopy(r["episodes"])]
+    out["episodes"] = [dict(e, episode=i) for i, e in enumerate(episodes)]
+    return out
+
+
+def _untraced(record: dict) -> dict:
+    out = copy.deepcopy(record)
+    for e in out["episodes"]:
+        e.pop("trace", None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A study folder with figures and report.html, and what built it."""
+    from pih.evaluate import EvalSettings, ExpertSource, evaluate
+    from pih.study.questions import answers
+
+    full = evaluate(ExpertSource(), EvalSettings(episodes=3, hole="random", seed=1, batch=3, trace="all"))
+    cut = evaluate(ExpertSource(), EvalSettings(episodes=2, hole="random", seed=2, batch=2, max_steps=12, trace="all"))
+    assert [e["outcome"] for e in full["episodes"]] == ["full"] * 3
+    assert all(e["outcome"] != "full" for e in cut["episodes"])
+    evals = report.Evals()
+    evals.add("1.1", "random", _merge(full, cut), seed=0)
+    evals.add("2.1", "random", _untraced(_merge(full, cut)), seed=0)
+    evals.add("1.3", "fixed", cut, seed=0)
+    evals.add("expert", "random", full)
+    rows = report.build_rows(evals, {"1.1": [0.05]})
+    comps = report.comparisons(rows)
+    answered = answers(evals.outcomes)
+    root = tmp_path_factory.mktemp("study")
+    report.figure_success(rows, root / "figures" / "success_by_controller.png")
+    settings = {"preset": "constructed", "episodes": 5, "seeds": 1}
+    timing = report_html.write_study_page(root, "Table 2 beside ours (constructed study)", rows, comps, answered,
+                                          evals, report.default_notes(5, 1), settings)
+    return {"root": root, "page": root / "report.html", "rows": rows, "answers": answered, "timing": timing,
+            "evals": evals}
+
+
+# ------------------------------------------------------------------ replay
+def test_replayed_wrist_frames_are_the_images_the_policy_saw() -> None:
+    """The env's own observations against frames replayed from the traced tip (rounded to 1e-4 mm
+    as the trace stores it): equal but for a few edge pixels."""
+    from pih.envs.peg_in_hole import EnvConfig, PegInHoleEnv
+    from pih.expert import ExpertConfig, ScriptedExpert
+
+    config = EnvConfig()
+    env = PegInHoleEnv(config)
+    try:
+        obs, info = env.reset(seed=7, options={"hole": "random"})
+        expert = ScriptedExpert(ExpertConfig(), config.max_step)
+        expert.reset(obs, info["hole_position"])
+        images, tips = [obs["image"]], [np.round(env.tip() * 1000.0, 4)]
+        for _ in range(40):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs)[0])
+            images.append(obs["image"])
+            tips.append(np.round(env.tip() * 1000.0, 4))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    with playback.Replayer(config) as replayer:
+        wrist, outside = replayer.render(info["hole_position"][:2], np.array(tips) / 1000.0)
+    assert wrist.shape == (len(images), 60, 60, 3) and outside.shape == (len(images), 120, 160, 3)
+    differing = (np.abs(wrist.astype(int) - np.stack(images)).max(axis=-1) > 0).sum(axis=(1, 2))
+    assert differing.max() <= 12 and differing.mean() < 3, differing  # of 3600 pixels
+    moved = np.abs(outside[0].astype(int) - outside[-1]).max(axis=-1) > 30
+    assert moved.sum() > 100, "the outside view does not show the peg moving"
+
+
+def test_frame_rows_subsample_evenly_and_keep_the_ends() -> None:
+    assert playback.frame_rows(5, 40) == [0, 1, 2, 3, 4]
+    for n in (41, 97, 151):
+        rows = playback.frame_rows(n, 40)
+        assert len(rows) == 40 and rows[0] == 0 and rows[-1] == n - 1 and rows == sorted(set(rows))
+        assert max(np.diff(rows)) - min(np.diff(rows)) <= 1
+
+
+def _episode(i: int, outcome: str, contact: list[int], stop: bool = False) -> dict:
+    n = len(contact)
+    trace = {"contact": contact, "depth": [0.0] * n, "lateral_error": [1.0] * n, "contact_force": [0.0] * n,
+             "tip": [[0.0, 0.0, 20.0]] * n, "setpoint": [[0.0, 0.0, 20.0]] * n}
+    return {"episode": i, "outcome": outcome, "protective_stop": stop, "trace": trace}
+
+
+def test_the_failure_shown_is_the_first_of_the_most_frequent_class() -> None:
+    stalled = _episode(0, "no_contact", [0, 0, 0])
+    landings = [_episode(i, "force_abort", [0, 1, 1], stop=True) for i in (1, 2)]
+    success = _episode(3, "full", [0, 1, 1])
+    s, f, s_note, f_note = playback.choose([{"episodes": [stalled, *landings, success]}], [0])
+    assert f[2]["episode"] == 1 and s[2]["episode"] == 3 and s_note == f_note == ""
+    s, f, s_note, f_note = playback.choose([{"episodes": [stalled]}, {"episodes": [success]}], [1, 0])
+    assert s[0] == 0 and f[0] == 1  # training seed 0 first
+    s, f, s_note, f_note = playback.choose([{"episodes": [dict(success, trace=None), stalled]}], [0])
+    assert s is None and s_note == "1 full insertion(s), none traced"
+    s, f, s_note, f_note = playback.choose([{"episodes": [success]}], [0])
+    assert f is None and f_note == "no failure in 1 episodes"
+
+
+def test_a_record_that_cannot_be_replayed_costs_its_row_the_clip_only(study) -> None:
+    """An env config of another code version (a key this one does not know)."""
+    record = copy.deepcopy(study["evals"].get("1.1", "random")[0])
+    record["env_config"]["scene"]["bogus"] = 1
+    evals = report.Evals()
+    evals.add("1.1", "random", record, seed=0)
+    [(row_id, clips)] = list(playback.row_clips(report.build_rows(evals), evals))
+    assert row_id == "1.1" and clips.success is None and clips.failure is None
+    assert clips.success_note.startswith("episode 0 cannot be replayed (PihError: invalid env config: unknown scene")
+    assert clips.failure_note.startswith("episode 3 cannot be replayed (PihError:")
+
+
+# ------------------------------------------------------------------ the page, statically
+class _Links(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.refs: list[str] = []
+        self.tags: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        self.tags.append(tag)
+        for name, value in attrs:
+            if name in ("src", "href", "srcset", "poster", "action", "data") and value is not None:
+                self.refs.append(value)
+            if name == "style" and value and "url(" in value:
+                self.refs += [part.split(")", 1)[0] for part in value.split("url(")[1:]]
+
+
+def test_the_page_is_self_contained_and_says_what_it_cannot_play(study) -> None:
+    text = study["page"].read_text()
+    links = _Links()
+    links.feed(text)
+    assert links.refs and all(r.startswith(("data:", "#")) for r in links.refs), \
+        [r[:60] for r in links.refs if not r.startswith(("data:", "#"))]
+    assert "http://" not in text and "https://" not in text and "<link rel=\"stylesheet\"" not in text
+    assert links.tags.count("figure") >= 3  # a figure and two players
+    clips = {rid: rc for rid, rc in playback.row_clips(study["rows"], study["evals"])}
+    players = sum((rc.success is not None) + (rc.failure is not None) for rc in clips.values())
+    assert text.count('<figure class="player') == players == 4  # 1.1 both, 1.3 a failure, the expert a success
+    assert "none to play back: no full insertion in 2 episodes" in text  # 1.3
+    assert "none to play back: no failure in 3 episodes" in text  # expert
+    assert "none to play back: 3 full insertion(s), none traced" in text  # 2.1
+    assert "none to play back: 2 failure(s), none traced" in text
+    assert study["timing"]["total_s"] < 20
+
+
+def test_without_opengl_the_page_says_why_there_is_no_playback(study, monkeypatch, tmp_path: Path) -> None:
+    from pih.errors import RenderingUnavailable
+
+    def unavailable(*args, **kwargs):
+        raise RenderingUnavailable("no working OpenGL backend: test")
+
+    monkeypatch.setattr(playback.Replayer, "__init__", unavailable)
+    report_html.write_study_page(tmp_path, "t", study["rows"], (), (), study["evals"])
+    text = (tmp_path / "report.html").read_text()
+    assert "No playback: no working OpenGL backend: test." in text and 'class="player' not in text
+
+
+# ------------------------------------------------------------------ the page in a browser
+@pytest.fixture(scope="module")
+def chromium() -> str:
+    exe = find_chromium()
+    if exe is None:
+        pytest.fail(INSTALL_HINT)
+    return exe
+
+
+def _url(path: Path) -> str:
+    return "file://" + urllib.parse.quote(str(path.resolve()))
+
+
+def _column(browser: Browser, table: str, col: int) -> list[str]:
+    return browser.evaluate(f"[...document.querySelectorAll('#{table} tbody tr')].map(r => r.cells[{col}].textContent)")
+
+
+def _click_header(browser: Browser, table: str, col: int) -> None:
+    browser.evaluate(f"document.querySelectorAll('#{table} thead th')[{col}].click()")
+
+
+def test_the_page_in_headless_chromium(study, chromium: str, tmp_path: Path) -> None:
+    page, rows = study["page"], study["rows"]
+    with Browser(chromium, 1280, 800) as browser:
+        browser.load(_url(page))
+        # every image decodes, each strip holds its frames side by side
+        strips = browser.evaluate("""Promise.all([...document.querySelectorAll('figure.player .view')].map(v => {
+            const img = new Image(); img.src = getComputedStyle(v).backgroundImage.slice(5, -2);
+            return img.decode().then(() => [img.naturalWidth, img.naturalHeight,
+                Number(v.closest('figure').dataset.n), v.classList.contains('wrist')]); }))""")
+        assert len(strips) == 8  # 4 players x 2 views
+        for width, height, frames, wrist in strips:
+            assert (width, height) == ((60 * frames, 60) if wrist else (160 * frames, 120))
+        assert browser.evaluate("[...document.images].every(i => i.complete && i.naturalWidth > 0)")
+        shot = browser.screenshot(tmp_path / "report_html.png")
+
+        # a row per network, in the table's order
+        assert _column(browser, "table2", 0) == [r.network_id for r in rows]
+        assert browser.evaluate("document.querySelectorAll('#table2 tbody tr').length") == len(rows) == 4
+
+        # sorting by full % (column 5), both ways; the ID column restores the order
+        full = sorted(r.ours.percent("full") for r in rows)
+        _click_header(browser, "table2", 5)
+        assert [float(x) for x in _column(browser, "table2", 5)] == full
+        _click_header(browser, "table2", 5)
+        assert [float(x) for x in _column(browser, "table2", 5)] == full[::-1]
+        _click_header(browser, "table2", 0)
+        assert _column(browser, "table2", 0) == [r.network_id for r in rows]
+        if study["answers"]:
+            _click_header(browser, "answers", 7)
+            effects = [float(x) for x in _column(browser, "answers", 7)]
+            assert effects == sorted(effects)
+
+        # playback: play advances, the scrubber moves the views and the F/T cursor
+        player = "document.querySelector('figure.player')"
+        assert browser.evaluate(f"{player}.dataset.frame") == "0"
+        browser.evaluate(f"{player}.querySelector('button.play').click()")
+        browser.evaluate("new Promise(r => setTimeout(r, 700))")
+        assert int(browser.evaluate(f"{player}.dataset.frame")) > 0
+        state = browser.evaluate(f"""(() => {{ const p = {player}, r = p.querySelector('input[type=range]');
+            r.value = r.max; r.dispatchEvent(new Event('input'));
+            const s = p.querySelector('svg.chart'), c = s.querySelector('.cursor');
+            const v = p.querySelector('.view.outside');
+            return [Number(p.dataset.frame), Number(r.max), v.style.backgroundPosition, Number(v.dataset.w),
+                    Number(c.getAttribute('x1')), Number(s.dataset.x0), Number(s.dataset.sx),
+                    Number(p.dataset.steps.split(' ').pop()), p.querySelector('output').textContent,
+                    p.querySelector('button.play').textContent]; }})()""")
+        frame, last, position, w, cursor, x0, sx, step, label, button = state
+        assert frame == last and position == f"{-last * w}px 0px"
+        assert cursor == pytest.approx(x0 + step * sx, abs=0.01) and cursor > x0
+        assert label.startswith(f"step {step} / ") and "play" in button  # the scrubber paused it
+
+        problems, urls = browser.problems(), browser.requested_urls()
+    assert problems == [], problems
+    assert urls and all(u == _url(page) or u.startswith("data:") for u in urls), [u[:80] for u in urls]
+
+    # the screenshot: 1280 x 800 and not blank
+    from matplotlib.image import imread
+
+    image = np.round(imread(shot)[..., :3] * 255).astype(np.uint8)
+    assert image.shape == (800, 1280, 3)
+    colours = np.unique(image.reshape(-1, 3).astype(np.int64) @ np.array([1 << 16, 1 << 8, 1]))
+    assert image.std() > 20 and len(colours) > 200 and (image.min(axis=-1) < 100).mean() > 0.01
+    ARTIFACTS.mkdir(exist_ok=True)
+    shutil.copyfile(shot, ARTIFACTS / "report_html.png")
+
+
+def test_the_browser_check_catches_a_broken_page(chromium: str, tmp_path: Path) -> None:
+    """The same checks fail on a page with a missing image, a console error and an exception."""
+    page = tmp_path / "broken.html"
+    page.write_text('<!DOCTYPE html><html><head><link rel="icon" href="data:,"></head><body>'
+                    '<img src="missing.png"><script>console.error("boom"); null.x;</script></body></html>')
+    with Browser(chromium) as browser:
+        browser.load(_url(page))
+        browser.evaluate("new Promise(r => setTimeout(r, 200))")
+        problems, urls = browser.problems(), browser.requested_urls()
+    assert any(p.startswith("failed request:") and "missing.png" in p for p in problems), problems
+    assert any(p == "console.error: boom" for p in problems), problems
+    assert any(p.startswith("exception:") for p in problems), problems
+    assert any(u.endswith("/missing.png") for u in urls)
+
+
+def test_a_page_that_fails_leaves_the_study_its_results(monkeypatch, capsys, tmp_path: Path) -> None:
+    """The pipeline writes results.json after the page: a failing page is reported, not raised."""
+    from pih.study import pipeline
+    from pih.study.presets import resolve
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(report_html, "write_study_page", broken)
+    timing = pipeline._write_page(tmp_path, resolve("smoke"), [], [], [], report.Evals(), {})
+    assert timing == {"error": "RuntimeError: boom"}
+    assert "report.html not written (RuntimeError: boom)" in capsys.readouterr().err
