@@ -25,6 +25,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--episodes", type=int, default=None, help="insertions per network and protocol (paper: 20)")
     p.add_argument("--workers", type=int, default=None, help="parallel tasks / cores (default: all cores)")
     p.add_argument("--networks", default=None, help="comma-separated paper IDs to run (e.g. 2.4,3.7; default all 21)")
+    p.add_argument("--imagenet-weights", type=Path, default=None, metavar="FILE",
+                   help="torchvision's ImageNet ResNet18 weights (resnet18-f37072fd.pth): adds ImageNet-encoder "
+                        "confounder rows to a preset that has confounder rows (thorough)")
     p.add_argument("--force", action="store_true", help="recompute everything, ignoring the cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -39,10 +42,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise PihError(f"--workers must be >= 1, got {args.workers}")
-    settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes)
+    settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes, imagenet_weights=args.imagenet_weights)
     selection = None if args.networks is None else tuple(s.strip() for s in args.networks.split(",") if s.strip())
     options = Options(root=args.out, executor=args.executor, address=args.ray_address, workers=args.workers or 0,
-                      selection=selection, force=args.force, progress=not args.no_progress)
+                      selection=selection, force=args.force, progress=not args.no_progress,
+                      imagenet_weights=args.imagenet_weights)
     try:
         outcome = reproduce(settings, options)
     except KeyboardInterrupt:

@@ -20,12 +20,15 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from pih.errors import PihError
 from pih.io import atomic_path
-from pih.policies.encoders import ImageEncoder, file_sha256
+
+if TYPE_CHECKING:  # torch stays out of processes that only need the names (the study's driver)
+    import torch
+
+    from pih.policies.encoders import ImageEncoder
 
 ENCODER_DIR = "encoders"
 """The encoder store's folder name inside a study folder."""
@@ -80,6 +83,8 @@ def store_encoder(encoder: ImageEncoder, store: Path, run_dir: Path) -> EncoderR
 def encoder_path(ref: EncoderRef, run_dir: Path) -> Path:
     """The encoder file of the checkpoint in ``run_dir``: next to its model file, else in its
     store; :class:`PihError` naming the file when neither holds it or its hash is not ``ref``'s."""
+    from pih.policies.encoders import file_sha256
+
     places = [run_dir / ref.file, run_dir / ref.store / ref.file]
     for path in dict.fromkeys(p.resolve() for p in places):
         if path.is_file():

@@ -53,6 +53,8 @@ class Options:
     force: bool = False
     """Recompute every task, ignoring the cache."""
     progress: bool = True
+    imagenet_weights: Path | None = None
+    """The ImageNet ResNet18 weights file whose SHA-256 is ``settings.imagenet_sha256``."""
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,8 @@ def reproduce(settings: StudySettings, options: Options) -> StudyRun:
         if not free:
             raise PihError(f"another pih reproduce is running in {root}; wait for it or choose another --out")
         clean_stale(root)
-        graph = build_graph(settings, selection)
+        files = {"imagenet": Path(options.imagenet_weights)} if options.imagenet_weights else None
+        graph = build_graph(settings, selection, weights_files=files)
         p = plan(root, graph, options.force)
         write_json(root / "study.json", {"settings": settings.to_dict(), "selection": selection,
                                          "tasks": len(graph.tasks)})

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 from pih.errors import PihError
 
@@ -62,6 +63,9 @@ class StudySettings:
     """Add the confounder rows beyond the paper (:func:`pih.study.tasks.confounder_networks`)."""
     confounder_encoders: tuple[str, ...] = ("random", "ssl")
     """Encoders of the confounder rows, beside the study's own."""
+    imagenet_sha256: str | None = None
+    """SHA-256 of the ImageNet ResNet18 weights file given to ``pih reproduce --imagenet-weights``
+    (None: none given); with confounders on it adds ``imagenet`` rows (the paper's encoder)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -76,6 +80,13 @@ class StudySettings:
         for ok, message in checks:
             if not ok:
                 raise PihError(f"invalid study setting: {message}")
+
+    @property
+    def confounder_encoder_list(self) -> tuple[str, ...]:
+        """The confounder rows' encoders: ``confounder_encoders``, plus ``imagenet`` when its
+        weights file was given."""
+        extra = ("imagenet",) if self.imagenet_sha256 and "imagenet" not in self.confounder_encoders else ()
+        return self.confounder_encoders + extra
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -113,9 +124,31 @@ PRESETS: dict[str, StudySettings] = {
 """The named presets; ``pih reproduce --preset NAME``."""
 
 
-def resolve(preset: str, seeds: int | None = None, episodes: int | None = None) -> StudySettings:
-    """The preset called ``preset`` with the given overrides; :class:`PihError` for an unknown name."""
+def resolve(preset: str, seeds: int | None = None, episodes: int | None = None,
+            imagenet_weights: Path | None = None) -> StudySettings:
+    """The preset called ``preset`` with the given overrides; :class:`PihError` for an unknown
+    name, or for an ``imagenet_weights`` file that is missing, is not a ResNet18 state dict, or is
+    given to a preset without confounder rows."""
     if preset not in PRESETS:
         raise PihError(f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
-    changes = {k: v for k, v in {"seeds": seeds, "episodes": episodes}.items() if v is not None}
+    changes: dict = {k: v for k, v in {"seeds": seeds, "episodes": episodes}.items() if v is not None}
+    if imagenet_weights is not None:
+        if not PRESETS[preset].confounders:
+            raise PihError(f"--imagenet-weights adds confounder rows, which preset {preset!r} has none of; "
+                           "use --preset thorough")
+        changes["imagenet_sha256"] = check_weights_file(Path(imagenet_weights))
     return dataclasses.replace(PRESETS[preset], **changes)
+
+
+def check_weights_file(path: Path) -> str:
+    """SHA-256 of a ResNet18 weights file that loads into the image encoder; :class:`PihError` otherwise."""
+    from pih.policies.encoders import EncoderWeights, file_sha256
+
+    if not path.is_file():
+        raise PihError(f"--imagenet-weights {path}: no such file")
+    sha = file_sha256(path)
+    try:
+        EncoderWeights(str(path), f"file-{sha[:16]}", path.resolve()).build()
+    except PihError as exc:
+        raise PihError(f"--imagenet-weights {path}: {str(exc).splitlines()[0]}") from exc
+    return sha

@@ -36,7 +36,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from pih.errors import PihError
-from pih.io import locked, read_json, write_json
+from pih.io import atomic_path, locked, read_json, write_json
+from pih.policies.encoder_store import ENCODER_DIR
 from pih.provenance import git_commit
 from pih.study.paper_table import CONTROLLER_ORDER, HORIZONS, network_id, paper_row
 from pih.study.presets import CONFOUNDER_CONTROLLERS, StudySettings
@@ -171,7 +172,7 @@ def confounder_networks(settings: StudySettings, selection: Sequence[str] | None
                 nid = network_id(controller, k)
                 if selection is not None and nid not in selection:
                     continue
-                out += [Network(nid, controller, k, seed, encoder=e) for e in settings.confounder_encoders]
+                out += [Network(nid, controller, k, seed, encoder=e) for e in settings.confounder_encoder_list]
                 if k > 1:
                     out.append(Network(nid, controller, k, seed, select="one_step"))
     return out
@@ -196,11 +197,19 @@ def eval_params(s: StudySettings, hole: Any, episodes: int | None = None, peg_of
             "peg_offset": None if peg_offset is None else list(peg_offset), "trace": trace or s.trace}
 
 
-def build_graph(s: StudySettings, selection: Sequence[str] | None = None) -> Graph:
-    """The study's tasks: data, encoder, EEf, the selected networks, their evaluations."""
+def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
+                weights_files: Mapping[str, Path] | None = None) -> Graph:
+    """The study's tasks: data, encoder, EEf, the selected networks, their evaluations.
+    ``weights_files``: encoder weights given as files (``{"imagenet": path}`` for
+    ``s.imagenet_sha256``), which a ``weights`` task copies into the study folder."""
     g = Graph()
     g.add(Task("collect", "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed"},
                output="data/demos.hdf5", exclusive=True))
+    if s.imagenet_sha256:
+        source = (weights_files or {}).get("imagenet")
+        sha = s.imagenet_sha256
+        g.add(Task("weights-imagenet", "weights", {"spec": "imagenet", "sha256": sha},
+                   output=f"{ENCODER_DIR}/imagenet-{sha[:16]}.pth", meta={"source": str(source) if source else None}))
     enc_deps = {s.encoder_weights: _encoder_tasks(g, s, s.encoder_weights)}
     nets = networks(s, selection)
     extra = confounder_networks(s, selection)
@@ -236,7 +245,9 @@ def _encoder_tasks(g: Graph, s: StudySettings, encoder: str) -> tuple[str, ...]:
     study's own encoder keeps the plain names ``pretrain`` and ``features``."""
     suffix = "" if encoder == s.encoder_weights else f"-{encoder}"
     deps: tuple[str, ...] = ("collect",)
-    if encoder in PRETRAINED:
+    if f"weights-{encoder}" in g.tasks:
+        deps += (f"weights-{encoder}",)
+    elif encoder in PRETRAINED:
         params = {"seed": 0} if encoder == "sim" else {"seed": 0, "objective": encoder}
         g.add(Task(f"pretrain{suffix}", "pretrain", params, exclusive=True))
         deps += (f"pretrain{suffix}",)
@@ -480,8 +491,27 @@ def _weights_spec(ctx: Context, spec: str) -> str:
     """The encoder weights a task uses: its ``pretrain`` task's file when it has one (so every task
     of a study uses exactly those weights, even if the code's cache key has changed since), else
     ``spec`` as configured."""
-    pretrained = [path for name, path in ctx.run.inputs.items() if name.startswith("pretrain")]
+    pretrained = [path for name, path in ctx.run.inputs.items() if name.startswith(("pretrain", "weights-"))]
     return str(pretrained[0]) if pretrained else spec
+
+
+@kind("weights")
+def _weights(ctx: Context) -> dict:
+    """Copy a given weights file into the study folder, checked against the SHA-256 the settings name."""
+    from pih.policies.encoders import file_sha256
+
+    source, want = ctx.run.task.meta.get("source"), ctx.params["sha256"]
+    if ctx.out.is_file() and file_sha256(ctx.out) == want:
+        return {"path": str(ctx.out), "sha256": want}
+    if not source or not Path(source).is_file():
+        raise PihError(f"the study needs its {ctx.params['spec']} weights (sha256 {want[:12]}...) again; pass the file "
+                       f"with --{ctx.params['spec']}-weights")
+    with atomic_path(ctx.out) as tmp:
+        shutil.copyfile(source, tmp)
+        got = file_sha256(tmp)
+        if got != want:
+            raise PihError(f"{source} changed since the study started (sha256 {got[:12]}..., expected {want[:12]}...)")
+    return {"path": str(ctx.out), "sha256": want}
 
 
 @kind("features")
@@ -498,7 +528,6 @@ def _features(ctx: Context) -> dict:
 
 @kind("train")
 def _train(ctx: Context) -> dict:
-    from pih.policies.encoder_store import ENCODER_DIR
     from pih.train import TrainConfig, train
 
     p = dict(ctx.params)
