@@ -12,7 +12,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from pih.errors import PihError
 
@@ -20,20 +20,8 @@ from pih.errors import PihError
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path to write; on success it replaces ``target`` atomically."""
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        with open(tmp_path, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private; artefacts are not
-        os.replace(tmp_path, target)
-    finally:
-        tmp_path.unlink(missing_ok=True)
-
+    with _written_beside(Path(target), os.replace) as tmp:
+        yield tmp
 
 
 @contextlib.contextmanager
@@ -44,6 +32,21 @@ def new_file_path(target: str | Path) -> Iterator[Path]:
     target = Path(target)
     if target.exists():
         raise PihError(f"{target} already exists; choose a new --out (it is never overwritten)")
+
+    def link(tmp: Path, final: Path) -> None:
+        try:
+            os.link(tmp, final)
+        except FileExistsError:
+            raise PihError(f"{final} appeared while it was being written; it was left as it is") from None
+
+    with _written_beside(target, link) as tmp:
+        yield tmp
+
+
+@contextlib.contextmanager
+def _written_beside(target: Path, publish: Callable[[Path, Path], None]) -> Iterator[Path]:
+    """A temporary file beside ``target`` to write; once written and synced, ``publish(tmp,
+    target)`` puts it in place; the temporary file is removed either way."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
     os.close(fd)
@@ -52,13 +55,11 @@ def new_file_path(target: str | Path) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o666 & ~_umask())
-        try:
-            os.link(tmp_path, target)
-        except FileExistsError:
-            raise PihError(f"{target} appeared while it was being written; it was left as it is") from None
+        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private; artefacts are not
+        publish(tmp_path, target)
     finally:
         tmp_path.unlink(missing_ok=True)
+
 
 def _umask() -> int:
     mask = os.umask(0)
