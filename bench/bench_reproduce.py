@@ -33,6 +33,8 @@ TARGET_MINUTES = {("paper", False): 8.0, ("paper", True): 1.0, ("thorough", Fals
 """Wall-time targets by (preset, rerun): cold paper <= 8 min, a warm rerun after a code-free change
 <= 1 min (``PIH_BENCH_WARM=1 PIH_BENCH_OUT=<a finished study>``: every task cached, the report
 alone), cold thorough <= 45 min (second round)."""
+SIZE_TARGET_MB = {"paper": 150}
+"""Study folder size target (lean artefacts): a ``paper`` folder <= 150 MB."""
 SAMPLE_S = 0.5
 
 
@@ -98,7 +100,9 @@ def run() -> list[Figure]:
     with tempfile.TemporaryDirectory(prefix="pih-bench-reproduce-") as tmp:
         if not WARM:
             env["PIH_CACHE_DIR"] = str(Path(tmp) / "cache")
-        code, seconds, largest, tree = reproduce(Path(OUT) if OUT else Path(tmp) / "results", env)
+        out = Path(OUT) if OUT else Path(tmp) / "results"
+        code, seconds, largest, tree = reproduce(out, env)
+        size = folder_bytes(out)
     if code != 0:
         raise RuntimeError(f"pih reproduce --preset {PRESET} exited with status {code}")
     minutes = seconds / 60
@@ -112,4 +116,20 @@ def run() -> list[Figure]:
                note="ru_maxrss of the children"),
         Figure(f"reproduce --preset {PRESET}, peak memory of the process tree", tree / 2**30, "GiB",
                note=f"sum of RSS over the tree, sampled every {SAMPLE_S} s"),
+        Figure(f"reproduce --preset {PRESET}, study folder size", size / 1e6, "MB",
+               f"<= {SIZE_TARGET_MB[PRESET]}" if PRESET in SIZE_TARGET_MB else "",
+               size / 1e6 <= SIZE_TARGET_MB[PRESET] if PRESET in SIZE_TARGET_MB else None,
+               "every file under --out (the frozen encoder stored once, in encoders/)"),
     ]
+
+
+def folder_bytes(root: Path) -> int:
+    """Bytes of every regular file under ``root`` (hard links counted once)."""
+    seen, total = set(), 0
+    for path in root.rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            st = path.stat()
+            if (st.st_dev, st.st_ino) not in seen:
+                seen.add((st.st_dev, st.st_ino))
+                total += st.st_size
+    return total

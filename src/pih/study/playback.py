@@ -74,6 +74,8 @@ class Clip:
     outside_size: tuple[int, int]
     trace: Mapping[str, list] = field(default_factory=dict)
     """:data:`TRACE_KEYS` of the episode's trace (mm, N)."""
+    step_seconds: float = 0.05
+    """The env's control period, s (``EnvConfig.control_period``): real time of one trace row."""
 
 
 @dataclass(frozen=True)
@@ -147,6 +149,8 @@ class Replayer:
         self._robot = CartesianServo(self.model, scene)
         self.wrist_size = scene.image_size
         self.outside_size = (width, height)
+        self.step_seconds = float(env_config.control_period)
+        """The env's control period, s: one trace row per step."""
         self._wrist = wrist_camera(self.model, scene.image_size)
         try:
             self._outside = LookAtCamera(self.model, height, width, **OUTSIDE_VIEW)
@@ -197,7 +201,7 @@ def replay(replayer: Replayer, network_id: str, kind: str, pick: Pick, max_frame
     mode = failure_mode(episode)
     return Clip(network_id, kind, int(seed), int(episode["episode"]), str(episode["outcome"]), mode,
                 int(episode["steps"]), tuple(rows), strip_jpeg(wrist), replayer.wrist_size, strip_jpeg(outside),
-                replayer.outside_size, {k: trace[k] for k in TRACE_KEYS if k in trace})
+                replayer.outside_size, {k: trace[k] for k in TRACE_KEYS if k in trace}, replayer.step_seconds)
 
 
 # ---------------------------------------------------------------------------------------- rows

@@ -43,9 +43,6 @@ FIGURES: tuple[tuple[str, str], ...] = (
 )
 """Known figures in page order, with captions; any other PNG in ``figures/`` follows them."""
 
-STEP_SECONDS = 0.05
-"""Control period of the episodes, s (the env's 20 Hz), for playback in real time."""
-
 MIN_FRAME_MS = 100
 """Playback never shows a frame for less than this (short episodes play at most at half speed)."""
 
@@ -357,7 +354,7 @@ def player(clip: Clip) -> str:
     """A playable episode: the two views (JPEG strips), play/pause, a scrubber, the F/T charts."""
     n = len(clip.rows)
     stride = (clip.rows[-1] - clip.rows[0]) / max(1, n - 1)
-    dt = max(MIN_FRAME_MS, round(1000 * STEP_SECONDS * stride))
+    dt = max(MIN_FRAME_MS, round(1000 * clip.step_seconds * stride))
     width, height = clip.outside_size
     ft = np.asarray(clip.trace.get("ft", np.zeros((clip.steps + 1, 6))), dtype=float)
     charts = (trace_chart(ft[:, :3], ("fx", "fy", "fz"), "N", clip.steps, "force")
@@ -374,7 +371,7 @@ def player(clip: Clip) -> str:
         f'<input type="range" min="0" max="{n - 1}" value="0" step="1" aria-label="frame">'
         f'<output></output></div>{charts}'
         f'<p class="hint">wrist camera (what the policy saw, {clip.wrist_size} px) · outside view · '
-        f"{n} of {clip.steps + 1} steps shown, {1000 * STEP_SECONDS * stride / dt:.2g}x real time</p></figure>"
+        f"{n} of {clip.steps + 1} steps shown, {1000 * clip.step_seconds * stride / dt:.2g}x real time</p></figure>"
     )
 
 
