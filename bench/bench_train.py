@@ -36,6 +36,8 @@ MAX_EPOCHS = PRESETS["paper"].epochs
 """Epochs of a paper-preset training run (the most; early stopping ends sooner)."""
 TARGET_SECONDS = 60.0
 FINETUNE_BATCH = 64
+BATCH = PRESETS["paper"].batch_size
+"""Samples per optimizer step in the study's trainings."""
 FINETUNE_STEPS = 3
 
 
@@ -138,9 +140,11 @@ def cached_figures() -> list[Figure]:
                       note=f"{CONTROLLER}, {REAL_DEMOS} demos ({summary['samples']['train']} train samples), "
                            f"{summary['epochs_run']} epochs incl. valid pass and checkpoints, 1 torch thread")]
     steps = max(1, round(steps_per_demo))
+    rate = matmul_flops_per_second()
     for horizon in (1, 3):
         seconds, n_train = synthetic_epoch_seconds(steps, horizon)
         total = seconds * MAX_EPOCHS
+        bound = epoch_flops(n_train, horizon) / rate
         figures += [
             Figure(f"training K={horizon}, {PAPER_DEMOS}-demo size, cached features", n_train / seconds,
                    "train samples/s", note=f"{n_train} train samples ({steps} steps/demo measured), epoch incl. valid pass"),
@@ -148,8 +152,47 @@ def cached_figures() -> list[Figure]:
                    f"<= {TARGET_SECONDS:.0f}", total <= TARGET_SECONDS,
                    f"{seconds:.2f} s/epoch x {MAX_EPOCHS} (the most; early stopping ends sooner); synthetic "
                    f"features, 1 torch thread"),
+            Figure(f"one controller K={horizon}, ratio to its FLOP bound", seconds / bound, "x",
+                   note=f"FLOP bound {bound * MAX_EPOCHS:.1f} s for {MAX_EPOCHS} epochs: the epoch's matmul FLOPs "
+                        f"(forward, weight and input gradients of every linear layer, the EEf rollout, the valid "
+                        f"pass) at this core's fp32 rate for the head's own shape, {rate / 1e9:.0f} GFLOP/s"),
         ]
     return figures
+
+
+def matmul_flops_per_second(repeats: int = 50) -> float:
+    """fp32 FLOP/s of one thread on the widest layer's matmul (batch x 572 @ 572 x 256)."""
+    from pih.policies.controllers import HEAD_HIDDEN
+
+    a, b = torch.randn(BATCH, 572), torch.randn(572, HEAD_HIDDEN)
+    for _ in range(5):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * BATCH * 572 * HEAD_HIDDEN * repeats / (time.perf_counter() - start)
+
+
+def epoch_flops(n_train: int, horizon: int) -> float:
+    """Matmul FLOPs of one epoch of :data:`CONTROLLER` (train + valid pass) at ``horizon``: per train
+    sample the forward (2 per weight), the weight gradient (2 per weight) and the input gradient of
+    every layer whose input needs one (2 per weight; not the first layer of the feature MLP), plus
+    K - 1 EEf forwards and input gradients; per valid sample the forward (twice at K > 1: the
+    K-step and the 1-step loss)."""
+    from pih.data.splits import split_sizes
+    from pih.policies.controllers import build_net, get_controller
+
+    def weights(net: torch.nn.Module) -> list[int]:
+        return [m.in_features * m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear)]
+
+    net, eef = build_net(get_controller(CONTROLLER), seed=0), build_net(get_controller("eef"), seed=0)
+    w, w_eef = weights(net), weights(eef)
+    first_feature_layer = net.feature_mlp[0].in_features * net.feature_mlp[0].out_features if net.feature_mlp else 0
+    train = 2 * sum(w) * 3 - 2 * first_feature_layer + (horizon - 1) * 2 * sum(w_eef) * 2
+    _, n_valid_demos, _ = split_sizes(PAPER_DEMOS)
+    n_valid = n_train * n_valid_demos // split_sizes(PAPER_DEMOS)[0]
+    valid = 2 * sum(w) * (2 if horizon > 1 else 1) + (horizon - 1) * 2 * sum(w_eef)
+    return n_train * train + n_valid * valid
 
 
 def finetune_figures() -> list[Figure]:
