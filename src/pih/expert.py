@@ -11,7 +11,8 @@
 - ``insert``: straight down at ``insert_step`` per step, correcting the small lateral error.
 
 The expert tracks its own set-point (the sum of its commands from the first observation), as a
-real controller on a position-controlled arm does.
+real controller on a position-controlled arm does; when the env executes something else (noise
+injection, :mod:`pih.data.noise`), :meth:`ScriptedExpert.executed` tells it.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ class ScriptedExpert:
         self.phase = _APPROACH
         self._hole = np.zeros(3)
         self._setpoint = np.zeros(3)
+        self._last = np.zeros(3)
         self._tare = 0.0
 
     def reset(self, obs: dict, hole_position: np.ndarray) -> None:
@@ -72,7 +74,14 @@ class ScriptedExpert:
             delta = self._insert(ee)
         delta = np.clip(delta, -self.max_step, self.max_step)
         self._setpoint += delta
+        self._last = delta
         return delta.astype(np.float32), self.phase
+
+    def executed(self, delta: np.ndarray) -> None:
+        """The env executed ``delta`` (3,) m instead of the action :meth:`act` just returned (noise
+        injection): the expert's set-point follows what was executed, and it replans from there."""
+        self._setpoint += np.asarray(delta, dtype=float) - self._last
+        self._last = np.asarray(delta, dtype=float)
 
     # ------------------------------------------------------------------ phases
     def _advance_phase(self, ee: np.ndarray, fz: float) -> None:

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from pih.data.episodes import episode_seed, run_expert_episode
 from pih.data.hdf5 import DemoFile, SplitArrays, content_hash, load_split, open_demos, root_attrs, write_demos
+from pih.data.noise import NoiseInjection
 from pih.data.schema import SPLITS, Episode
 from pih.data.shards import (
     MANIFEST, ShardInfo, clear_partial, locked, make_manifest, partial_dir, read_manifest, read_shard,
@@ -99,10 +100,13 @@ def collect(
     env_config: EnvConfig | None = None,
     expert_config: ExpertConfig | None = None,
     progress: bool = True,
+    noise: NoiseInjection | None = None,
 ) -> CollectSummary:
     """Collect ``episodes`` expert demonstrations into the HDF5 file ``out``.
 
     ``hole``: ``"fixed"`` (the training location, the paper's setting) or ``"random"``.
+    ``noise``: inject noise into the executed actions (DART, :mod:`pih.data.noise`); the labels
+    stay the expert's clean actions.
     ``workers``: processes (default: all cores). An existing ``out`` or ``<out>.partial`` is
     refused unless ``resume`` (finish it; settings must match) or ``force`` (start over and
     replace ``out`` at the end). Bad settings raise :class:`PihError` before anything is written.
@@ -112,13 +116,15 @@ def collect(
     env_config = env_config or EnvConfig()
     expert_config = expert_config or ExpertConfig()
     workers = _check_settings(episodes, seed, hole, workers, resume, force, env_config)
+    noise_dict = noise.to_dict() if noise is not None and noise.active else None
     manifest = make_manifest({"episodes": episodes, "seed": seed, "hole": hole, "env_config": env_config.to_dict(),
-                              "expert_config": dataclasses.asdict(expert_config)})
+                              "expert_config": dataclasses.asdict(expert_config), "noise": noise_dict})
     folder = partial_dir(out)
     mode = _prepare(out, folder, manifest, resume, force)
     if mode == "complete":
         return _summary_of_file(out, start)
-    job = Job(folder=folder, seed=seed, hole=hole, env_config=env_config, expert_config=expert_config)
+    job = Job(folder=folder, seed=seed, hole=hole, env_config=env_config, expert_config=expert_config,
+              noise=noise if noise_dict else None)
     seeds = {i: episode_seed(seed, i) for i in range(episodes)}
     with locked(folder):
         _start_or_check(folder, manifest, mode)
@@ -126,7 +132,7 @@ def collect(
         todo = [i for i in range(episodes) if i not in shards]
         with _drop_if_empty(folder):
             shards.update(_collect_missing(job, todo, workers, len(shards), episodes, progress))
-        _assemble(out, folder, seeds, root_attrs(seed, episodes, hole, env_config, manifest["expert_config"]))
+        _assemble(out, folder, seeds, root_attrs(seed, episodes, hole, env_config, manifest["expert_config"], noise_dict))
         remove_partial(folder)
     return _summary(out, shards, len(todo), episodes - len(todo), len(discarded), start)
 

@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from pih.data.noise import EpisodeNoise
 from pih.data.schema import Episode
 from pih.envs import ENV_ID
 from pih.envs.peg_in_hole import PHASES, EnvConfig
@@ -35,28 +36,39 @@ def make_expert(env: gym.Env, expert_config: ExpertConfig) -> ScriptedExpert:
     return ScriptedExpert(expert_config, max_step=env.unwrapped.config.max_step)
 
 
-def run_expert_episode(env: gym.Env, expert: ScriptedExpert, seed: int, hole: Any = "fixed") -> Episode:
+def run_expert_episode(env: gym.Env, expert: ScriptedExpert, seed: int, hole: Any = "fixed",
+                       noise: EpisodeNoise | None = None) -> Episode:
     """Roll out ``expert`` in ``env`` from ``reset(seed=seed, options={"hole": hole})`` until the
     episode terminates (``full`` or ``force_abort``) or is truncated by the time limit.
 
     Row t of the result holds observation o_t, the action the expert chose from it and that
     action's phase; the observation after the last action is not recorded. ``hole`` is
-    ``"fixed"``, ``"random"`` or an (x, y) position in metres.
+    ``"fixed"``, ``"random"`` or an (x, y) position in metres. With ``noise`` (a noisy episode of
+    :mod:`pih.data.noise`) the env executes the perturbed action, the expert follows it, and the
+    episode records the clean action as ``actions`` and the executed one as ``executed_actions``.
     """
     obs, info = env.reset(seed=seed, options={"hole": hole})
     expert.reset(obs, info["hole_position"])
+    max_step = float(env.unwrapped.config.max_step)
     steps: list[tuple[dict, np.ndarray, int, float, bool]] = []
+    executed: list[np.ndarray] = []
     done = False
     while not done:
         action, phase = expert.act(obs)
-        next_obs, reward, terminated, truncated, info = env.step(action)
+        applied = action
+        if noise is not None and noise.noisy:
+            applied = noise.perturb(action, max_step)
+            expert.executed(applied)
+        next_obs, reward, terminated, truncated, info = env.step(applied)
         done = bool(terminated or truncated)
         steps.append((obs, action, PHASES.index(phase), float(reward), done))
+        executed.append(applied)
         obs = next_obs
-    return _to_episode(steps, info, seed)
+    return _to_episode(steps, info, seed, np.stack(executed) if noise is not None and noise.noisy else None)
 
 
-def _to_episode(steps: list[tuple[dict, np.ndarray, int, float, bool]], info: dict, seed: int) -> Episode:
+def _to_episode(steps: list[tuple[dict, np.ndarray, int, float, bool]], info: dict, seed: int,
+                executed: np.ndarray | None = None) -> Episode:
     """Stack the recorded steps into arrays."""
     obs = [s[0] for s in steps]
     episode = Episode(
@@ -71,6 +83,7 @@ def _to_episode(steps: list[tuple[dict, np.ndarray, int, float, bool]], info: di
         hole_position=np.asarray(info["hole_position"], dtype=np.float64),
         seed=int(seed),
         peak_force=float(info["peak_force"]),
+        executed_actions=None if executed is None else executed.astype(np.float32, copy=False),
     )
     episode.check()
     return episode

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from pih.data.schema import (
-    ARRAY_KEYS, DEMO_ATTRS, ENV_TYPE, FORMAT, FORMAT_VERSION, ROOT_ATTRS, SPLITS, SUCCESS, Episode,
+    ARRAY_KEYS, DEMO_ATTRS, ENV_TYPE, FORMAT, FORMAT_VERSION, OPTIONAL_KEYS, ROOT_ATTRS, SPLITS, SUCCESS, Episode,
     dataset_path, demo_index, demo_name, step_dtypes,
 )
 from pih.data.splits import split_demos
@@ -43,9 +43,11 @@ _DEMO_RE = re.compile(r"^demo_\d+$")
 
 
 # ---------------------------------------------------------------------- writer
-def root_attrs(seed: int, episodes: int, hole: str, env_config: EnvConfig, expert_config: dict) -> dict[str, Any]:
+def root_attrs(seed: int, episodes: int, hole: str, env_config: EnvConfig, expert_config: dict,
+               noise: dict | None = None) -> dict[str, Any]:
     """The root attributes of a file collected with these settings (plus ``git_commit`` and
-    ``torch_version`` where known: collection runs no torch, but every artefact names it)."""
+    ``torch_version`` where known: collection runs no torch, but every artefact names it).
+    ``noise``: the collection's :class:`pih.data.noise.NoiseInjection` as a dict, when active."""
     import pih
     from pih.provenance import git_commit, torch_version
 
@@ -54,13 +56,18 @@ def root_attrs(seed: int, episodes: int, hole: str, env_config: EnvConfig, exper
         "hole": hole, "env_config": json.dumps(env_config.to_dict()), "expert_config": json.dumps(expert_config),
         "mujoco_version": mujoco.__version__, "pih_version": pih.__version__, "phase_names": json.dumps(list(PHASES)),
     }
-    optional = {"git_commit": git_commit(), "torch_version": torch_version()}
+    optional = {"git_commit": git_commit(), "torch_version": torch_version(),
+                "noise": json.dumps(noise) if noise else None}
     return attrs | {k: v for k, v in optional.items() if v}
 
 
-def env_args(env_config: EnvConfig) -> dict[str, Any]:
-    """robomimic's ``env_args``: how to rebuild the environment the demos come from."""
-    return {"env_name": ENV_ID, "type": ENV_TYPE, "env_kwargs": {"config": env_config.to_dict()}}
+def env_args(env_config: EnvConfig, noise: dict | None = None) -> dict[str, Any]:
+    """robomimic's ``env_args``: how to rebuild the environment the demos come from; a noisy
+    collection adds ``pih_collection.noise`` (the env itself is the same)."""
+    args = {"env_name": ENV_ID, "type": ENV_TYPE, "env_kwargs": {"config": env_config.to_dict()}}
+    if noise:
+        args["pih_collection"] = {"noise": noise}
+    return args
 
 
 def write_demos(path: Path, episodes: Iterable[tuple[int, Episode]], attrs: dict[str, Any],
@@ -84,7 +91,8 @@ def write_demos(path: Path, episodes: Iterable[tuple[int, Episode]], attrs: dict
             outcomes[demo_name(index)] = episode.outcome
             total += episode.num_samples
         data.attrs["total"] = total
-        data.attrs["env_args"] = json.dumps(env_args(env_config))
+        noise = json.loads(attrs["noise"]) if "noise" in attrs else None
+        data.attrs["env_args"] = json.dumps(env_args(env_config, noise))
         _write_masks(f, outcomes, int(attrs["seed"]), masks)
     return outcomes
 
@@ -102,6 +110,8 @@ def _write_demo(data: h5py.Group, name: str, episode: Episode) -> None:
                                  compression_opts=GZIP_LEVEL)
         else:
             group.create_dataset(dataset_path(key), data=array)
+    for key, array in episode.optional_arrays().items():
+        group.create_dataset(key, data=array)
 
 
 def _write_masks(f: h5py.File, outcomes: dict[str, str], seed: int, given: dict[str, list[str]] | None) -> None:
@@ -199,6 +209,7 @@ class DemoFile:
             **{key: self.array(name, key) for key in ARRAY_KEYS}, outcome=str(group.attrs["outcome"]),
             hole_position=np.asarray(group.attrs["hole_position"], dtype=np.float64), seed=int(group.attrs["seed"]),
             peak_force=float(group.attrs.get("peak_force", np.nan)),
+            **{key: self._read(f"data/{name}/{key}") for key in OPTIONAL_KEYS if key in group},
         )
 
     def close(self) -> None:
@@ -302,6 +313,12 @@ def _validate_demo(path: Path, name: str, group: Any, image_size: int) -> None:
         ds = group[dataset_path(key)]
         if ds.shape != (t, *shape) or ds.dtype != dtype:
             raise PihError(f"dataset {path}: {full} has shape {ds.shape} {ds.dtype}, expected {(t, *shape)} {dtype}")
+    shape, dtype = step_dtypes(image_size)["actions"]
+    for key in OPTIONAL_KEYS:
+        ds = group.get(key)
+        if ds is not None and (ds.shape != (t, *shape) or ds.dtype != dtype):
+            raise PihError(f"dataset {path}: data/{name}/{key} has shape {ds.shape} {ds.dtype}, "
+                           f"expected {(t, *shape)} {dtype}")
 
 
 def _require(path: Path, missing: list[str]) -> None:
@@ -322,7 +339,7 @@ def _decoded_attrs(path: Path, attrs: h5py.AttributeManager) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in attrs.items():
         value = _text(value) if isinstance(value, (str, bytes)) else value
-        if key in ("env_config", "expert_config", "phase_names"):
+        if key in ("env_config", "expert_config", "phase_names", "noise"):
             try:
                 value = json.loads(value)
             except ValueError as exc:

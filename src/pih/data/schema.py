@@ -30,6 +30,9 @@ STEP_KEYS: tuple[str, ...] = ("actions", "phase", "rewards", "dones")
 """Per-step datasets directly under ``/data/demo_<i>``."""
 ARRAY_KEYS: tuple[str, ...] = OBS_KEYS + STEP_KEYS
 """Every per-step array of an episode, by its short name."""
+OPTIONAL_KEYS: tuple[str, ...] = ("executed_actions",)
+"""Per-step arrays only some episodes have, directly under ``/data/demo_<i>``: the set-point
+changes the env executed when they differ from the labels (noise injection, :mod:`pih.data.noise`)."""
 DEMO_ATTRS: tuple[str, ...] = ("num_samples", "outcome", "seed", "hole_position")
 ROOT_ATTRS: tuple[str, ...] = (
     "pih_format", "format_version", "seed", "episodes", "hole", "env_config", "expert_config",
@@ -92,6 +95,9 @@ class Episode:
     hole_position: np.ndarray
     seed: int
     peak_force: float = float("nan")
+    executed_actions: np.ndarray | None = None
+    """(T, 3) float32 m: what the env executed after o_t when noise was injected (``actions``
+    stays the expert's clean label for o_t); None when every label was executed as it is."""
 
     @property
     def num_samples(self) -> int:
@@ -107,12 +113,20 @@ class Episode:
         """The per-step arrays by short name (see :data:`ARRAY_KEYS`)."""
         return {key: getattr(self, key) for key in ARRAY_KEYS}
 
+    def optional_arrays(self) -> dict[str, np.ndarray]:
+        """The :data:`OPTIONAL_KEYS` arrays this episode has."""
+        return {key: getattr(self, key) for key in OPTIONAL_KEYS if getattr(self, key) is not None}
+
     def check(self) -> None:
         """Raise ``ValueError`` if shapes, dtypes or labels are inconsistent."""
         size = self.image.shape[1] if self.image.ndim == 4 else -1
         t = self.num_samples
         for key, (shape, dtype) in step_dtypes(size).items():
             arr = getattr(self, key)
+            if arr.shape != (t, *shape) or arr.dtype != dtype:
+                raise ValueError(f"{key} has shape {arr.shape} {arr.dtype}, expected {(t, *shape)} {dtype}")
+        for key, arr in self.optional_arrays().items():
+            shape, dtype = step_dtypes(size)["actions"]
             if arr.shape != (t, *shape) or arr.dtype != dtype:
                 raise ValueError(f"{key} has shape {arr.shape} {arr.dtype}, expected {(t, *shape)} {dtype}")
         if t < 1:

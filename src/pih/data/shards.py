@@ -25,7 +25,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from pih.data.schema import ARRAY_KEYS, FORMAT, FORMAT_VERSION, Episode
+from pih.data.schema import ARRAY_KEYS, FORMAT, FORMAT_VERSION, OPTIONAL_KEYS, Episode
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
 
@@ -38,7 +38,7 @@ MANIFEST = "manifest.json"
 PARTIAL_FORMAT = f"{FORMAT}-partial"
 _SHARD_RE = re.compile(r"^episode_(\d{6,})\.npz$")
 _META_KEYS = ("index", "seed", "outcome", "hole_position", "peak_force")
-SETTINGS = ("format_version", "episodes", "seed", "hole", "env_config", "expert_config", "mujoco_version",
+SETTINGS = ("format_version", "episodes", "seed", "hole", "env_config", "expert_config", "noise", "mujoco_version",
             "pih_version")
 """Manifest fields that must match for a resume (other versions could simulate other episodes)."""
 
@@ -73,7 +73,7 @@ def write_shard(folder: Path, index: int, episode: Episode) -> Path:
     }
     with atomic_path(target) as tmp:
         with open(tmp, "wb") as f:  # a file object, so numpy does not append ".npz" to the name
-            np.savez_compressed(f, **episode.arrays(), **meta)
+            np.savez_compressed(f, **episode.arrays(), **episode.optional_arrays(), **meta)
     return target
 
 
@@ -82,7 +82,7 @@ def read_shard(path: Path, index: int, seed: int) -> Episode | None:
     seed ``seed``; ``None`` for a missing, truncated, corrupt or foreign shard."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            if set(z.files) != set(ARRAY_KEYS) | set(_META_KEYS):
+            if not set(ARRAY_KEYS) | set(_META_KEYS) <= set(z.files) <= set(ARRAY_KEYS) | set(_META_KEYS) | set(OPTIONAL_KEYS):
                 return None
             data = {key: z[key] for key in z.files}  # reading checks each member's CRC
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error):
@@ -92,6 +92,7 @@ def read_shard(path: Path, index: int, seed: int) -> Episode | None:
     episode = Episode(
         **{key: data[key] for key in ARRAY_KEYS}, outcome=str(data["outcome"]),
         hole_position=data["hole_position"], seed=int(data["seed"]), peak_force=float(data["peak_force"]),
+        **{key: data[key] for key in OPTIONAL_KEYS if key in data},
     )
     try:
         episode.check()

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from pih.data.episodes import episode_seed, make_env, make_expert, run_expert_episode
+from pih.data.noise import EpisodeNoise, NoiseInjection
 from pih.data.shards import ShardInfo, write_shard
 from pih.envs.peg_in_hole import EnvConfig, SimulationError
 from pih.expert import ExpertConfig
@@ -39,6 +40,8 @@ class Job:
     hole: str
     env_config: EnvConfig
     expert_config: ExpertConfig
+    noise: NoiseInjection | None = None
+    """Noise injected into the executed actions (DART); None: the expert's actions as they are."""
 
 
 class EpisodeRunner:
@@ -52,7 +55,8 @@ class EpisodeRunner:
     def __call__(self, index: int) -> ShardInfo:
         seed = episode_seed(self.job.seed, index)
         try:
-            episode = run_expert_episode(self.env, self.expert, seed, self.job.hole)
+            noise = EpisodeNoise(self.job.noise, self.job.seed, index) if self.job.noise is not None else None
+            episode = run_expert_episode(self.env, self.expert, seed, self.job.hole, noise)
         except SimulationError as exc:
             raise RuntimeError(f"episode {index} (env seed {seed}) became unstable: {exc}") from exc
         write_shard(self.job.folder, index, episode)

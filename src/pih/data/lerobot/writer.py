@@ -104,6 +104,9 @@ def export_lerobot(data: str | Path, out: str | Path, repo_id: str | None = None
         raise PihError(f"{out} already exists; choose a new --out folder (it is never overwritten)")
     with open_demos(data) as demos:
         fps = fps_of(demos.env_config)
+        if demos.attrs.get("noise"):
+            raise PihError(f"{data} was collected with noise injection (--noise): its executed actions have no "
+                           "LeRobot feature yet, so the export would drop them; export a file collected without --noise")
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=_parent(out)))
         try:
             written = _write_dataset(demos, tmp, fps, repo_id or f"local/{out.name}", limits, progress)
