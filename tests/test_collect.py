@@ -90,8 +90,9 @@ def test_resume_after_sigkill_equals_uninterrupted(reference: Path, tmp_path: Pa
     kept[1].write_bytes(kept[1].read_bytes()[:100])
     (folder / ".tmp-episode_000011.npz.x").write_bytes(b"partial")
     (tmp_path / ".tmp-killed.hdf5.y").write_bytes(b"partial")
+    temporary = list(folder.glob(".tmp-*"))  # ours, and one the kill left if it hit a shard's write
     summary = collect(out, EPISODES, seed=3, workers=2, resume=True, progress=False)
-    assert summary.reused == len(kept) - 1 and summary.discarded == 2
+    assert summary.reused == len(kept) - 1 and summary.discarded == 1 + len(temporary)
     assert summary.collected == EPISODES - summary.reused
     assert content_hash(out) == content_hash(reference)
     assert sorted(p.name for p in tmp_path.iterdir()) == [out.name], "no shards or temporary files left"
