@@ -45,6 +45,7 @@ from pih.data import features as feats
 from pih.data.demos import SplitArrays
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
+from pih.policies.conditioning import INPUT_CONDITIONING
 from pih.policies.controllers import ControllerNet, ControllerSpec, PolicyModule, build_net, get_controller
 from pih.policies.encoder_store import store_encoder
 from pih.policies.encoders import EncoderWeights, ImageEncoder, file_sha256, resolve_encoder_weights
@@ -96,6 +97,9 @@ class TrainConfig:
     fits the expert's executed action), the same for every K. Early stopping follows it too."""
     hidden: int = 256
     """Hidden width of the 2-layer head."""
+    input_conditioning: str = "none"
+    """``clip``: clamp each normalised low-dimensional input to the train split's range, so an
+    unseen force saturates (:mod:`pih.policies.conditioning`); ``none``: the paper's recipe."""
     finetune: bool = False
     """Train the image encoder end to end (CUDA when available) instead of using cached features."""
     encoder_store: Path | None = None
@@ -120,6 +124,8 @@ class TrainConfig:
             (self.weight_decay >= 0, "weight decay must be >= 0"), (self.patience >= 1, "patience must be >= 1"),
             (self.hidden >= 1, "hidden width must be >= 1"),
             (self.select in SELECTIONS, f"select must be one of {', '.join(SELECTIONS)}"),
+            (self.input_conditioning in INPUT_CONDITIONING,
+             f"input conditioning must be one of {', '.join(INPUT_CONDITIONING)}"),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]
         for ok, message in checks:
@@ -345,6 +351,8 @@ def _resolved_config(cfg: TrainConfig, spec: ControllerSpec) -> dict:
     d["eef"] = d["eef"] if cfg.horizon > 1 else None
     d["encoder_weights"] = cfg.encoder_weights if spec.image else None
     d["finetune"] = cfg.finetune and spec.image
+    if cfg.input_conditioning == "none":  # the paper's recipe: configs as before this option
+        d.pop("input_conditioning")
     return d
 
 
@@ -355,7 +363,8 @@ def _run_header(cfg: TrainConfig, spec: ControllerSpec, fingerprint: str, weight
         "format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION,
         "train_config": _resolved_config(cfg, spec),
         "controller": spec.to_dict(),
-        "architecture": {"hidden": cfg.hidden, "head_layers": 2},
+        "architecture": {"hidden": cfg.hidden, "head_layers": 2,
+                         **({"input_conditioning": cfg.input_conditioning} if cfg.input_conditioning != "none" else {})},
         "encoder": None if weights is None else {"weights": weights.spec, "weights_id": weights.weights_id,
                                                  "finetune": cfg.finetune},
         "loss": {"horizon": cfg.horizon, "unit": LOSS_UNIT,
@@ -493,7 +502,7 @@ def _device(cfg: TrainConfig, spec: ControllerSpec) -> torch.device:
 
 def _build_model(cfg: TrainConfig, spec: ControllerSpec, encoder: ImageEncoder | None,
                  data: TrainingData) -> torch.nn.Module:
-    net = build_net(spec, cfg.seed, cfg.hidden)
+    net = build_net(spec, cfg.seed, cfg.hidden, cfg.input_conditioning)
     net.fit_normalizers(data.stats)
     if cfg.finetune and spec.image:
         return PolicyModule(spec, encoder, net)

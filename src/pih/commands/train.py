@@ -17,7 +17,8 @@ DEFAULTS = {"horizon": 1, "seed": 0, "encoder_weights": "sim", "epochs": 100, "b
             "patience": 15, "select": "horizon"}
 """TrainConfig's defaults as quoted by ``--help`` (a test keeps them equal)."""
 
-_OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience", "select")
+_OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience", "select",
+             "input_conditioning")
 """Flags passed to TrainConfig only when given."""
 
 
@@ -50,6 +51,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--select", choices=("horizon", "one_step"),
                    help="checkpoint selection: best valid loss under the run's K-step loss (horizon) or under the "
                         f"1-step loss (one_step) (default: {DEFAULTS['select']})")
+    p.add_argument("--input-conditioning", choices=("none", "clip"),
+                   help="clip: clamp each normalised F/T and tip input to the training split's range, so an unseen "
+                        "force saturates instead of extrapolating (default: none, the paper's recipe)")
     p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")

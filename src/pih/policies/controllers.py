@@ -29,6 +29,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from pih.policies.conditioning import RangeClip, check_conditioning
 from pih.policies.encoders import ImageEncoder
 from pih.policies.registry import (  # noqa: F401 - re-exported: the table lives beside the networks
     ACTION_DIM, FEATURE_DIM, FEATURE_WIDTH, LOW_DIM_KEYS, ControllerSpec, controller_names, get_controller,
@@ -81,10 +82,15 @@ class ControllerNet(nn.Module):
     inputs the spec does not use may be None. Normalisation buffers are set by :meth:`fit_normalizers`.
     """
 
-    def __init__(self, spec: ControllerSpec, hidden: int = HEAD_HIDDEN) -> None:
+    def __init__(self, spec: ControllerSpec, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none") -> None:
         super().__init__()
         self.spec = spec
+        self.input_conditioning = check_conditioning(input_conditioning)
         self.norms = nn.ModuleDict({k: Normalizer(LOW_DIM_KEYS[k]) for k in spec.raw + spec.features})
+        self.clips = (nn.ModuleDict({k: RangeClip(LOW_DIM_KEYS[k]) for k in spec.raw + spec.features})
+                      if input_conditioning == "clip" else None)
+        """Per low-dimensional key, the clamp to the train split's normalised range
+        (:mod:`pih.policies.conditioning`); None for the paper's recipe."""
         if spec.image:
             self.norms["image"] = Normalizer(FEATURE_DIM)
         self.norms["action"] = Normalizer(ACTION_DIM)
@@ -98,6 +104,8 @@ class ControllerNet(nn.Module):
         with torch.no_grad():
             for key, norm in self.norms.items():
                 norm.fit(data[key], STD_FLOORS[key])
+            for key, clip in (self.clips or {}).items():
+                clip.fit(self.norms[key](data[key].float()))
 
     def forward(self, feat: torch.Tensor | None, ft: torch.Tensor | None, ee: torch.Tensor | None) -> torch.Tensor:
         return self.from_normalized(*self.normalize_inputs(feat, ft, ee))
@@ -107,8 +115,12 @@ class ControllerNet(nn.Module):
         """``(feat, ft, ee)`` through their normalisers (inputs the spec does not read become None).
         Element-wise, so normalising a whole split once gives the same numbers as per batch."""
         inputs = {"image": feat, "ft": ft, "ee": ee}
-        return tuple(self.norms[k](inputs[k]) if k in self.norms and inputs[k] is not None else None
-                     for k in ("image", "ft", "ee"))
+        out = {k: self.norms[k](inputs[k]) if k in self.norms and inputs[k] is not None else None
+               for k in ("image", "ft", "ee")}
+        for key, clip in (self.clips or {}).items():
+            if out[key] is not None:
+                out[key] = clip(out[key])
+        return out["image"], out["ft"], out["ee"]
 
     def from_normalized(self, feat: torch.Tensor | None, ft: torch.Tensor | None,
                         ee: torch.Tensor | None) -> torch.Tensor:
@@ -144,9 +156,9 @@ class PolicyModule(nn.Module):
         return self.net(feat, ft, ee)
 
 
-def build_net(spec: ControllerSpec, seed: int, hidden: int = HEAD_HIDDEN) -> ControllerNet:
+def build_net(spec: ControllerSpec, seed: int, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none") -> ControllerNet:
     """A :class:`ControllerNet` whose initial weights are drawn from torch seed ``seed``
     (the caller's global RNG state is left untouched)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return ControllerNet(spec, hidden)
+        return ControllerNet(spec, hidden, input_conditioning)

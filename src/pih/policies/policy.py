@@ -20,6 +20,7 @@ import torch
 from pih.errors import PihError
 from pih.io import read_json
 from pih.policies.controllers import ControllerNet, ControllerSpec, LOW_DIM_KEYS, PolicyModule
+from pih.policies.conditioning import check_conditioning
 from pih.policies.encoders import ImageEncoder
 
 RUN_FORMAT = "pih-run"
@@ -28,10 +29,12 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 
 
-def build_module(spec: ControllerSpec, hidden: int, net: ControllerNet | None = None) -> PolicyModule:
+def build_module(spec: ControllerSpec, hidden: int, net: ControllerNet | None = None,
+                 input_conditioning: str = "none") -> PolicyModule:
     """An untrained :class:`PolicyModule` for ``spec`` (or around ``net``), in eval mode."""
     encoder = ImageEncoder() if spec.image else None
-    return PolicyModule(spec, encoder, net if net is not None else ControllerNet(spec, hidden)).eval()
+    net = net if net is not None else ControllerNet(spec, hidden, input_conditioning)
+    return PolicyModule(spec, encoder, net).eval()
 
 
 @dataclass
@@ -57,8 +60,8 @@ class Policy:
             raise PihError(f"checkpoint folder {run_dir} does not exist; pass a run folder written by "
                            "`pih train --out DIR` (or `pih reproduce`, under OUT/runs/)")
         config = read_json(run_dir / CONFIG_FILE, what="checkpoint config")
-        spec, hidden = _parse_config(config, run_dir)
-        module = build_module(spec, hidden)
+        spec, hidden, conditioning = _parse_config(config, run_dir)
+        module = build_module(spec, hidden, input_conditioning=conditioning)
         _load_into(module, run_dir, config.get("encoder") or {})
         # The camera image arrives channels-last (B, H, W, 3); keeping the weights in the same
         # memory format spares oneDNN a reorder per convolution per call (~1.8x at batch 1,
@@ -101,7 +104,7 @@ class Policy:
         return (size, size, 3)
 
 
-def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int]:
+def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int, str]:
     try:
         if config.get("format") != RUN_FORMAT:
             raise ValueError(f"format is {config.get('format')!r}, not {RUN_FORMAT!r}")
@@ -109,12 +112,13 @@ def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int]:
             raise ValueError(f"format_version {config['format_version']} is newer than this pih ({RUN_FORMAT_VERSION})")
         spec = ControllerSpec.from_dict(config["controller"])
         hidden = int(config["architecture"]["hidden"])
+        conditioning = check_conditioning(str(config["architecture"].get("input_conditioning", "none")))
         if not isinstance(config["env_config"], dict):
             raise ValueError("env_config is not an object")
     except (AttributeError, KeyError, TypeError, ValueError) as exc:
         raise PihError(f"{run_dir / CONFIG_FILE} is not a valid pih checkpoint config "
                        f"({type(exc).__name__}: {exc})") from exc
-    return spec, hidden
+    return spec, hidden, conditioning
 
 
 def _read_weights(path: Path) -> dict[str, torch.Tensor]:
