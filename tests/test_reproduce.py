@@ -176,6 +176,8 @@ def test_a_changed_setting_reruns_only_what_depends_on_it(study, tmp_path: Path)
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns("*.safetensors"))  # keep disk use small
     for run in (root / "runs").iterdir():
         os.link(run / "model.safetensors", copy / "runs" / run.name / "model.safetensors")
+    for encoder in (root / "encoders").iterdir():  # the frozen encoder the checkpoints reference
+        os.link(encoder, copy / "encoders" / encoder.name)
     n_before = len(_events(copy, "start"))
     settings = dataclasses.replace(PRESETS["smoke"], trajectory_offset=(-0.01, 0.012))
     outcome = reproduce(settings, Options(root=copy, workers=1, progress=False))
