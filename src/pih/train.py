@@ -146,11 +146,7 @@ SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 class SplitTensors:
     """One split in memory. ``x``: image features (N, 512) float32 (frozen encoder), images
     (N, H, W, 3) uint8 (finetune) or None; ``ft`` (N, 6); ``ee`` (N, 3) m; ``actions`` (N, 3) m;
-    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``).
-
-    ``normalized``: ``x``, ``ft`` and ``ee`` already went through the controller's normalisers
-    (:func:`prenormalize`); ``rollout_ee`` (N, 3) m is then the measured ee the K-step rollout
-    starts from (else ``ee`` is)."""
+    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``)."""
 
     x: torch.Tensor | None
     ft: torch.Tensor | None
@@ -158,50 +154,13 @@ class SplitTensors:
     actions: torch.Tensor
     index: torch.Tensor
     mask: torch.Tensor
-    normalized: bool = False
-    rollout_ee: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
 
     def to(self, device: torch.device) -> "SplitTensors":
-        move = lambda t: t.to(device) if isinstance(t, torch.Tensor) else t  # noqa: E731
+        move = lambda t: None if t is None else t.to(device)  # noqa: E731
         return SplitTensors(*(move(getattr(self, f.name)) for f in dataclasses.fields(self)))
-
-    def rows(self, rows: torch.Tensor | None = None) -> "Rows":
-        """The per-sample inputs of ``rows`` (all of them, uncopied, when None), in that order."""
-        pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows])  # noqa: E731
-        start = self.rollout_ee if self.normalized else self.ee
-        return Rows(pick(self.x), pick(self.ft), pick(self.ee), pick(start), pick(self.index), pick(self.mask))
-
-
-@dataclass
-class Rows:
-    """Samples of a split taken out in some order (see :meth:`SplitTensors.rows`); their targets
-    still index the split's ``actions``."""
-
-    x: torch.Tensor | None
-    ft: torch.Tensor | None
-    ee: torch.Tensor | None
-    start_ee: torch.Tensor | None
-    index: torch.Tensor
-    mask: torch.Tensor
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def slice(self, start: int, stop: int) -> "Rows":
-        """Samples ``start:stop`` (views, no copy)."""
-        parts = (getattr(self, f.name) for f in dataclasses.fields(self))  # astuple would deep-copy the tensors
-        return Rows(*(None if t is None else t[start:stop] for t in parts))
-
-
-def prenormalize(split: SplitTensors, net: ControllerNet) -> SplitTensors:
-    """``split`` with its inputs through ``net``'s (fitted, fixed) normalisers once, so an epoch
-    does not repeat them per batch; same numbers as normalising per batch (element-wise)."""
-    with torch.no_grad():
-        x, ft, ee = net.normalize_inputs(split.x, split.ft, split.ee)
-    return SplitTensors(x, ft, ee, split.actions, split.index, split.mask, normalized=True, rollout_ee=split.ee)
 
 
 @dataclass
@@ -250,17 +209,11 @@ Predictor = Callable[[torch.Tensor | None, torch.Tensor | None, torch.Tensor | N
 def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
                eef: RolloutModel | None) -> torch.Tensor:
     """Per-sample loss (B,) mm^2 of ``rows`` of ``split``: eq. 2 with horizon ``horizon``."""
-    return rows_loss(model, split.rows(rows), split, horizon, eef)
-
-
-def rows_loss(model: Predictor, rows: Rows, split: SplitTensors, horizon: int,
-              eef: RolloutModel | None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of samples ``rows`` taken out of ``split`` (targets from its actions)."""
-    predict = model.from_normalized if split.normalized else model
-    first = predict(rows.x, rows.ft, rows.ee)
-    index, mask = rows.index[:, :horizon], rows.mask[:, :horizon]
-    start = rows.start_ee if horizon > 1 else None
-    return per_sample_loss(rollout(first, start, horizon, eef), split.actions[index], mask)
+    pick = lambda t: None if t is None else t[rows]  # noqa: E731
+    first = model(pick(split.x), pick(split.ft), pick(split.ee))
+    index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
+    ee = split.ee[rows] if horizon > 1 else None
+    return per_sample_loss(rollout(first, ee, horizon, eef), split.actions[index], mask)
 
 
 def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,
@@ -269,25 +222,23 @@ def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: Rol
     was_training = model.training
     model.eval()
     total = 0.0
-    every = split.rows()
     with torch.no_grad():
         for start in range(0, len(split), batch):
-            total += float(rows_loss(model, every.slice(start, start + batch), split, horizon, eef).sum())
+            rows = torch.arange(start, min(start + batch, len(split)), device=split.actions.device)
+            total += float(batch_loss(model, split, rows, horizon, eef).sum())
     model.train(was_training)
     return total / len(split)
 
 
 def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split: SplitTensors, cfg: TrainConfig,
                 eef: RolloutModel | None, generator: torch.Generator) -> float:
-    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2).
-    The split is put in that order once (one gather per tensor), then read batch by batch."""
+    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2)."""
     model.train()
     order = torch.randperm(len(split), generator=generator).to(split.actions.device)
-    shuffled = split.rows(order)
     total = 0.0
     for start in range(0, len(split), cfg.batch_size):
-        rows = shuffled.slice(start, start + cfg.batch_size)
-        loss = rows_loss(model, rows, split, cfg.horizon, eef).mean()
+        rows = order[start:start + cfg.batch_size]
+        loss = batch_loss(model, split, rows, cfg.horizon, eef).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -515,8 +466,6 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     device = _device(cfg, spec)
     data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress, feature_threads)
     model = _build_model(cfg, spec, encoder, data).to(device)
-    if isinstance(model, ControllerNet):  # frozen features: normalise each split once
-        data.splits = {k: prenormalize(v, model) for k, v in data.splits.items()}
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
                                  fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x

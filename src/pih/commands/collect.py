@@ -22,9 +22,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--noise", metavar="SIGMA_MM", default=None,
                    help="inject zero-mean Gaussian noise into the executed actions (DART): one sigma in mm per "
                         "step for every axis, or x,y,z; the recorded actions stay the expert's clean labels")
-    p.add_argument("--noise-episodes", type=float, default=1.0, metavar="FRACTION",
+    p.add_argument("--noise-episodes", type=float, default=None, metavar="FRACTION",
                    help="fraction of episodes that get noise (default 1)")
-    p.add_argument("--noise-steps", type=float, default=1.0, metavar="FRACTION",
+    p.add_argument("--noise-steps", type=float, default=None, metavar="FRACTION",
                    help="fraction of a noisy episode's steps that are perturbed (default 1)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection with the same settings")
     p.add_argument("--force", action="store_true", help="start over, replacing an existing output")
@@ -39,9 +39,11 @@ def run(args: argparse.Namespace) -> int:
     from pih.data.noise import NoiseInjection
     from pih.errors import PihError
 
-    if args.noise is None and (args.noise_episodes != 1.0 or args.noise_steps != 1.0):
+    fractions = {"episodes": args.noise_episodes, "steps": args.noise_steps}
+    if args.noise is None and any(v is not None for v in fractions.values()):
         raise PihError("--noise-episodes and --noise-steps need --noise SIGMA_MM")
-    noise = NoiseInjection.from_cli(args.noise, args.noise_episodes, args.noise_steps) if args.noise else None
+    given = {k: v for k, v in fractions.items() if v is not None}
+    noise = NoiseInjection.from_cli(args.noise, **given) if args.noise else None
     summary = collect(
         out=args.out, episodes=args.episodes, seed=args.seed, hole=args.hole, workers=args.workers,
         resume=args.resume, force=args.force, progress=not args.no_progress, noise=noise,

@@ -108,31 +108,23 @@ class ControllerNet(nn.Module):
                 clip.fit(self.norms[key](data[key].float()))
 
     def forward(self, feat: torch.Tensor | None, ft: torch.Tensor | None, ee: torch.Tensor | None) -> torch.Tensor:
-        return self.from_normalized(*self.normalize_inputs(feat, ft, ee))
-
-    def normalize_inputs(self, feat: torch.Tensor | None, ft: torch.Tensor | None,
-                         ee: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
-        """``(feat, ft, ee)`` through their normalisers (inputs the spec does not read become None).
-        Element-wise, so normalising a whole split once gives the same numbers as per batch."""
-        inputs = {"image": feat, "ft": ft, "ee": ee}
-        out = {k: self.norms[k](inputs[k]) if k in self.norms and inputs[k] is not None else None
-               for k in ("image", "ft", "ee")}
-        for key, clip in (self.clips or {}).items():
-            if out[key] is not None:
-                out[key] = clip(out[key])
-        return out["image"], out["ft"], out["ee"]
-
-    def from_normalized(self, feat: torch.Tensor | None, ft: torch.Tensor | None,
-                        ee: torch.Tensor | None) -> torch.Tensor:
-        """:meth:`forward` on inputs already passed through :meth:`normalize_inputs`; action (B, 3) m."""
-        inputs = {"image": feat, "ft": ft, "ee": ee}
-        parts = [feat] if self.spec.image else []
+        inputs = self.normalize_inputs({"image": feat, "ft": ft, "ee": ee})
+        parts = [inputs["image"]] if self.spec.image else []
         parts += [inputs[k] for k in self.spec.raw]
         if self.feature_mlp is not None:
             low = torch.cat([inputs[k] for k in self.spec.features], dim=-1)
             parts.append(self.feature_mlp(low))
         out = self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
         return self.norms["action"].inverse(out)
+
+    def normalize_inputs(self, inputs: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
+        """``image``, ``ft``, ``ee`` through their normalisers, then (input conditioning) the
+        low-dimensional ones through their clamps; keys the spec does not read become None."""
+        out = {k: self.norms[k](v) if k in self.norms and v is not None else None for k, v in inputs.items()}
+        for key, clip in (self.clips or {}).items():
+            if out[key] is not None:
+                out[key] = clip(out[key])
+        return out
 
 
 class PolicyModule(nn.Module):
