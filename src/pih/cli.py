@@ -13,7 +13,7 @@ import importlib
 import sys
 import traceback
 
-COMMANDS = ("collect", "train", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
+COMMANDS = ("collect", "train", "dagger", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
             "pretrain")
 """Subcommand modules under ``pih.commands``; a command is one module and one entry here (``export_dataset``
 registers ``pih export-dataset``)."""

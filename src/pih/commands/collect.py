@@ -26,6 +26,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="fraction of episodes that get noise (default 1)")
     p.add_argument("--noise-steps", type=float, default=None, metavar="FRACTION",
                    help="fraction of a noisy episode's steps that are perturbed (default 1)")
+    p.add_argument("--expert", choices=("scripted", "force-aware"), default="scripted",
+                   help="scripted: the paper's approach-align-insert demonstrator (default); force-aware: the same "
+                        "moves from the measured state, plus backing off, yielding to the wall and re-aligning "
+                        "when blocked (pih.force_expert)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection with the same settings")
     p.add_argument("--force", action="store_true", help="start over, replacing an existing output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -38,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from pih.data.demos import collect
     from pih.data.noise import NoiseInjection
     from pih.errors import PihError
+    from pih.force_expert import ForceAwareConfig
 
     fractions = {"episodes": args.noise_episodes, "steps": args.noise_steps}
     if args.noise is None and any(v is not None for v in fractions.values()):
@@ -47,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     summary = collect(
         out=args.out, episodes=args.episodes, seed=args.seed, hole=args.hole, workers=args.workers,
         resume=args.resume, force=args.force, progress=not args.no_progress, noise=noise,
+        expert_config=ForceAwareConfig() if args.expert == "force-aware" else None,
     )
     print(summary.line())
     return 0

@@ -23,16 +23,26 @@ _OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from pih.policies.registry import controller_names
-
     p = sub.add_parser("train", help="train a controller with the multi-step-ahead loss",
                        description="Train a behavioural-cloning controller on a pih demonstration file.")
+    p.add_argument("--out", type=Path, required=True, help="run folder to write")
+    add_training_options(p)
+    p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
+    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
+    p.add_argument("--force", action="store_true", help="replace an existing run in --out")
+    p.set_defaults(func=run)
+
+
+def add_training_options(p: argparse.ArgumentParser) -> None:
+    """The flags that describe a training run (data, controller, loss, encoder, optimiser,
+    threads), shared by ``pih train`` and ``pih dagger``."""
+    from pih.policies.registry import controller_names
+
     p.add_argument("--data", type=Path, required=True, help="demonstration file (HDF5) from `pih collect`")
     p.add_argument("--controller", required=True, metavar="NAME",
                    help=f"one of: {', '.join(controller_names())}")
     p.add_argument("--horizon", type=int, metavar="K",
                    help=f"K of the multi-step-ahead loss; K > 1 needs --eef (default: {DEFAULTS['horizon']})")
-    p.add_argument("--out", type=Path, required=True, help="run folder to write")
     p.add_argument("--seed", type=int,
                    help=f"seed of the initial weights and the shuffling (default: {DEFAULTS['seed']})")
     p.add_argument("--encoder-weights", metavar="WEIGHTS",
@@ -54,15 +64,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--input-conditioning", choices=("none", "clip"),
                    help="clip: clamp each normalised F/T and tip input to the training split's range, so an unseen "
                         "force saturates instead of extrapolating (default: none, the paper's recipe)")
-    p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
-    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
-    p.add_argument("--force", action="store_true", help="replace an existing run in --out")
     p.add_argument("--threads", type=int, metavar="N",
                    help="torch intra-op threads (default: 1 with the frozen encoder, where the small MLPs train "
                         "fastest on one thread and a busy machine does not slow them down, while features not yet "
                         "cached are computed on every core; torch's default with --finetune)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
 
 
 def config_from_args(args: argparse.Namespace) -> "TrainConfig":
@@ -70,24 +76,25 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
     from pih.train import TrainConfig
 
     given = {k: getattr(args, k) for k in _OPTIONAL if getattr(args, k) is not None}
-    return TrainConfig(data=args.data, controller=args.controller, out=args.out, finetune=args.finetune,
-                       resume=args.resume, force=args.force, encoder_store=args.encoder_store, **given)
+    return TrainConfig(data=args.data, controller=args.controller, out=args.out,
+                       finetune=getattr(args, "finetune", False), resume=getattr(args, "resume", False),
+                       force=getattr(args, "force", False), encoder_store=args.encoder_store, **given)
 
 
-def _set_threads(args: argparse.Namespace) -> None:
+def set_threads(args: argparse.Namespace) -> None:
     import torch  # noqa: F401  (imported first, so limit_threads reaches its pool)
 
     from pih.errors import PihError
     from pih.threads import limit_threads, training_threads
 
-    threads = args.threads if args.threads is not None else training_threads(args.finetune)
+    threads = args.threads if args.threads is not None else training_threads(getattr(args, "finetune", False))
     if threads is not None:
         if threads < 1:
             raise PihError("--threads must be >= 1")
         limit_threads(threads)
 
 
-def _feature_threads(args: argparse.Namespace) -> int | None:
+def feature_threads(args: argparse.Namespace) -> int | None:
     """Every core for the feature pass (large convolutions) unless ``--threads`` says otherwise."""
     from pih.threads import available_cores
 
@@ -100,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
     from pih.train import SUMMARY_FILE, train
 
     cfg = config_from_args(args)
-    _set_threads(args)
-    out = train(cfg, progress=not args.quiet, feature_threads=_feature_threads(args))
+    set_threads(args)
+    out = train(cfg, progress=not args.quiet, feature_threads=feature_threads(args))
     s = read_json(out / SUMMARY_FILE, what="run summary")
     print(f"trained {s['controller']} K={s['horizon']}: best epoch {s['best_epoch']}/{s['epochs_run']}, "
           f"valid {s['valid_loss']:.4g} {s['loss_unit']}, test {s['test_loss']:.4g} {s['loss_unit']} "

@@ -12,6 +12,7 @@ from pih.data.schema import Episode
 from pih.envs import ENV_ID
 from pih.envs.peg_in_hole import PHASES, EnvConfig
 from pih.expert import ExpertConfig, ScriptedExpert
+from pih.force_expert import ForceAwareConfig, ForceAwareExpert
 
 _EPISODE_STREAM = 0
 """First word of the SeedSequence spawn key for episode seeds (the split uses another)."""
@@ -31,12 +32,16 @@ def make_env(env_config: EnvConfig) -> gym.Env:
     return gym.make(ENV_ID, config=env_config)
 
 
-def make_expert(env: gym.Env, expert_config: ExpertConfig) -> ScriptedExpert:
-    """The scripted expert with the env's action limit."""
-    return ScriptedExpert(expert_config, max_step=env.unwrapped.config.max_step)
+def make_expert(env: gym.Env, expert_config: ExpertConfig) -> ScriptedExpert | ForceAwareExpert:
+    """The expert ``expert_config`` describes (a :class:`~pih.force_expert.ForceAwareConfig` gives
+    the force-aware one), with the env's action limit."""
+    max_step = env.unwrapped.config.max_step
+    if isinstance(expert_config, ForceAwareConfig):
+        return ForceAwareExpert(expert_config, max_step=max_step)
+    return ScriptedExpert(expert_config, max_step=max_step)
 
 
-def run_expert_episode(env: gym.Env, expert: ScriptedExpert, seed: int, hole: Any = "fixed",
+def run_expert_episode(env: gym.Env, expert: ScriptedExpert | ForceAwareExpert, seed: int, hole: Any = "fixed",
                        noise: EpisodeNoise | None = None) -> Episode:
     """Roll out ``expert`` in ``env`` from ``reset(seed=seed, options={"hole": hole})`` until the
     episode terminates (``full`` or ``force_abort``) or is truncated by the time limit.

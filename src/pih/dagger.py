@@ -1,0 +1,309 @@
+"""DAgger (Ross et al. 2011): roll out the learned policy, label what it visits with the expert, retrain.
+
+Round 0 trains on the expert's demonstrations. Round ``r >= 1`` rolls out ``episodes`` insertions
+with round ``r - 1``'s controller, where each step executes the expert's action with probability
+``beta_r = beta * beta_decay ** (r - 1)`` and the controller's otherwise (the beta mixture), labels
+every visited state with the force-aware expert (:func:`pih.force_expert.label`, a function of the
+measured tip, the servo's set-point and the F/T reading, so it can label any state the policy
+reaches), appends those episodes to the training split of the aggregate, and trains round ``r``
+from scratch on demos + every rollout so far, as in the original algorithm.
+
+Output folder ``out``::
+
+    round_0/          run folder of ``pih train`` on the demonstrations
+    data_<r>.hdf5     the aggregate after round r's rollouts: a valid pih demonstration file
+                      (root attribute ``dagger``: the settings and the rounds so far)
+    round_<r>/        run folder trained on data_<r>.hdf5
+    dagger.json       per round: the rollouts' outcomes under the mixture, samples, losses
+
+In the aggregate a rollout episode's ``actions`` are the expert's labels for the states the
+mixture visited, ``executed_actions`` what was executed, ``outcome`` what the mixture achieved;
+the rollouts are in the ``train`` mask whatever their outcome (the labels are the expert's), the
+``valid`` and ``test`` masks stay the demonstrations' so the losses of every round compare. A
+finished round is kept when the command is run again (the interrupted one is redone).
+
+Rollout episode ``i`` of round ``r`` resets the env and draws its mixture from a stream of
+``(seed, r, i)`` only, so a round's data are the same for any number of workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from pih.data.schema import Episode
+from pih.errors import PihError
+from pih.force_expert import ForceAwareConfig, ForceAwareExpert
+from pih.io import atomic_path, read_json, write_json
+
+DAGGER_FILE = "dagger.json"
+_DAGGER_STREAM = 3
+"""First word of the SeedSequence spawn key of rollouts (episodes 0, split 1, noise 2)."""
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """The DAgger loop's settings; ``train`` is the :class:`pih.train.TrainConfig` of round 0
+    (its ``data`` the demonstrations; ``out`` is replaced per round)."""
+
+    train: Any
+    out: Path
+    rounds: int = 3
+    episodes: int = 200
+    """Rollouts per round."""
+    beta: float = 0.5
+    """Probability of executing the expert's action in round 1."""
+    beta_decay: float = 0.5
+    """Factor on beta per later round."""
+    hole: str = "fixed"
+    """Where the hole is in the rollouts: ``fixed`` (where the demos were) or ``random``."""
+    seed: int = 0
+    """Seed of the rollouts' resets and mixtures."""
+    batch: int = 25
+    """Envs stepped in lockstep per rollout chunk (one batched network forward per step); the
+    chunks are fixed by it, never by the worker count."""
+    expert: ForceAwareConfig = field(default_factory=ForceAwareConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        checks = [
+            (self.rounds >= 1, "rounds must be >= 1"), (self.episodes >= 1, "episodes per round must be >= 1"),
+            (0.0 <= self.beta <= 1.0, "beta must be in [0, 1]"), (0.0 <= self.beta_decay <= 1.0,
+                                                                  "beta decay must be in [0, 1]"),
+            (self.hole in ("fixed", "random"), "hole must be fixed or random"),
+            (self.batch >= 1, "batch must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise PihError(f"invalid DAgger setting: {message}")
+
+    def beta_of(self, round_: int) -> float:
+        """beta of round ``round_ >= 1``."""
+        return self.beta * self.beta_decay ** (round_ - 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rounds": self.rounds, "episodes": self.episodes, "beta": self.beta, "beta_decay": self.beta_decay,
+                "hole": self.hole, "seed": self.seed, "batch": self.batch, "expert": dataclasses.asdict(self.expert)}
+
+
+def rollout_seed(seed: int, round_: int, index: int) -> np.random.SeedSequence:
+    """The SeedSequence of rollout ``index`` of round ``round_``."""
+    return np.random.SeedSequence(entropy=int(seed), spawn_key=(_DAGGER_STREAM, int(round_), int(index)))
+
+
+# ------------------------------------------------------------------------------------ rollouts
+@dataclass
+class _Rollout:
+    env: Any
+    expert: ForceAwareExpert
+    rng: np.random.Generator
+    seed: int
+    obs: dict
+    info: dict
+    rows: list = field(default_factory=list)
+    done: bool = False
+
+
+def rollout_chunk(policy: Any, env_config: Any, indices: Sequence[int], round_: int, cfg: DaggerConfig,
+                  max_steps: int | None = None) -> list[tuple[int, Episode]]:
+    """Roll out episodes ``indices`` of round ``round_`` in lockstep with ``policy`` (a
+    :class:`pih.evaluate.BatchPolicy`) under the beta mixture; every visited state labelled by
+    the force-aware expert. Returns ``(index, Episode)`` pairs in index order."""
+    from pih.data.episodes import make_env
+
+    beta = cfg.beta_of(round_)
+    slots = []
+    for i in indices:
+        ss = rollout_seed(cfg.seed, round_, i)
+        env_seed, mix_seed = ss.generate_state(2, dtype=np.uint32)
+        env = make_env(env_config)
+        obs, info = env.reset(seed=int(env_seed), options={"hole": cfg.hole})
+        expert = ForceAwareExpert(cfg.expert, max_step=float(env.unwrapped.config.max_step))
+        expert.reset(obs, info["hole_position"])
+        policy.reset(i, obs, info)
+        slots.append(_Rollout(env, expert, np.random.default_rng(int(mix_seed)), int(env_seed), obs, info))
+    try:
+        while running := [(i, s) for i, s in zip(indices, slots) if not s.done]:
+            batch = {k: np.stack([s.obs[k] for _, s in running]) for k in policy.keys}
+            actions = np.asarray(policy.act(batch, [i for i, _ in running]), dtype=np.float32)
+            for (i, slot), action in zip(running, actions):
+                _step(slot, action, beta, max_steps)
+        return [(i, _episode(s)) for i, s in zip(indices, slots)]
+    finally:
+        for s in slots:
+            s.env.close()
+
+
+def _step(slot: _Rollout, policy_action: np.ndarray, beta: float, max_steps: int | None) -> None:
+    env = slot.env.unwrapped
+    label, phase = slot.expert.label(slot.obs, env.robot.setpoint(env.data))
+    executed = label if slot.rng.random() < beta else np.clip(policy_action, -env.config.max_step, env.config.max_step)
+    obs, reward, terminated, truncated, info = slot.env.step(executed)
+    slot.rows.append((slot.obs, label, phase, float(reward), executed.astype(np.float32)))
+    slot.obs, slot.info = obs, info
+    slot.done = bool(terminated or truncated or (max_steps is not None and len(slot.rows) >= max_steps))
+
+
+def _episode(slot: _Rollout) -> Episode:
+    from pih.envs.peg_in_hole import PHASES
+
+    rows, n = slot.rows, len(slot.rows)
+    episode = Episode(
+        image=np.stack([r[0]["image"] for r in rows]).astype(np.uint8, copy=False),
+        ft=np.stack([r[0]["ft"] for r in rows]).astype(np.float32, copy=False),
+        ee=np.stack([r[0]["ee"] for r in rows]).astype(np.float32, copy=False),
+        actions=np.stack([r[1] for r in rows]).astype(np.float32, copy=False),
+        phase=np.array([PHASES.index(r[2]) for r in rows], dtype=np.uint8),
+        rewards=np.array([r[3] for r in rows], dtype=np.float32),
+        dones=np.array([i == n - 1 for i in range(n)], dtype=np.uint8),
+        outcome=str(slot.info["outcome"]), hole_position=np.asarray(slot.info["hole_position"], dtype=np.float64),
+        seed=slot.seed, peak_force=float(slot.info["peak_force"]),
+        executed_actions=np.stack([r[4] for r in rows]).astype(np.float32, copy=False),
+    )
+    episode.check()
+    return episode
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(run_dir: Path) -> None:
+    from pih.evaluate import CheckpointSource
+    from pih.threads import SMALL_NETWORK_THREADS, limit_threads
+
+    limit_threads(SMALL_NETWORK_THREADS)
+    source = CheckpointSource(Path(run_dir))
+    _WORKER["policy"], _WORKER["env"] = source.load(), source.env_config()
+    limit_threads(SMALL_NETWORK_THREADS)
+
+
+def _worker_chunk(indices: list[int], round_: int, cfg: DaggerConfig) -> list[tuple[int, Episode]]:
+    return rollout_chunk(_WORKER["policy"], _WORKER["env"], indices, round_, cfg)
+
+
+def rollouts(run_dir: Path, round_: int, cfg: DaggerConfig, workers: int,
+             tick: Callable[[int], None] = lambda n: None) -> list[tuple[int, Episode]]:
+    """Round ``round_``'s rollouts of the controller in ``run_dir``, on ``workers`` spawned
+    processes (one torch thread each); ``(index, Episode)`` in index order."""
+    parts = [list(range(s, min(s + cfg.batch, cfg.episodes))) for s in range(0, cfg.episodes, cfg.batch)]
+    if workers <= 1:  # in this process (tests, or one core): the same chunks, so the same episodes
+        from pih.evaluate import CheckpointSource
+
+        source = CheckpointSource(Path(run_dir))
+        policy, env_config = source.load(), source.env_config()
+        out: list[tuple[int, Episode]] = []
+        for p in parts:
+            out += rollout_chunk(policy, env_config, p, round_, cfg)
+            tick(len(p))
+        return out
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(parts))), mp_context=ctx,
+                             initializer=_init_worker, initargs=(Path(run_dir),)) as pool:
+        futures = [pool.submit(_worker_chunk, p, round_, cfg) for p in parts]
+        for future in as_completed(futures):
+            tick(len(future.result()))
+        return [pair for f in futures for pair in f.result()]
+
+
+# ------------------------------------------------------------------------------------ aggregate
+def write_aggregate(path: Path, demos_path: Path, added: Sequence[Episode], info: dict[str, Any]) -> None:
+    """Write ``path``: every demo of ``demos_path`` as it is, then the ``added`` rollouts (their
+    indices follow the demos'), the rollouts in the train mask; root attribute ``dagger`` = ``info``."""
+    import h5py
+
+    from pih.data.hdf5 import open_demos, write_demos
+    from pih.data.schema import SPLITS, demo_index, demo_name
+
+    with h5py.File(demos_path, "r") as f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    with open_demos(demos_path) as demos:
+        masks = {s: list(demos.split(s)) for s in SPLITS}
+        first = 1 + max(demo_index(n) for n in demos.demos)
+        masks["train"] += [demo_name(first + k) for k in range(len(added))]
+        attrs["episodes"] = len(demos.demos) + len(added)
+        attrs["dagger"] = json.dumps(info)
+
+        def episodes() -> Iterator[tuple[int, Episode]]:
+            for name in demos.demos:
+                yield demo_index(name), demos.episode(name)
+            for k, episode in enumerate(added):
+                yield first + k, episode
+
+        with atomic_path(path) as tmp:
+            write_demos(tmp, episodes(), attrs, masks)
+
+
+def read_rollouts(aggregate: Path, demos_path: Path) -> list[Episode]:
+    """The rollout episodes of an aggregate :func:`write_aggregate` wrote (those beyond the demos')."""
+    from pih.data.hdf5 import open_demos
+
+    with open_demos(demos_path) as demos:
+        known = set(demos.demos)
+    with open_demos(aggregate) as agg:
+        return [agg.episode(n) for n in agg.demos if n not in known]
+
+
+# ------------------------------------------------------------------------------------ the loop
+def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
+               train_fn: Callable[..., Path] | None = None) -> dict[str, Any]:
+    """Run the DAgger loop of ``cfg`` (see the module docstring); returns ``dagger.json``'s content."""
+    from tqdm import tqdm
+
+    from pih.data.demos import open_demos
+    from pih.train import SUMMARY_FILE, train
+
+    train_fn = train_fn or train
+    out = cfg.out
+    demos_path = Path(cfg.train.data)
+    open_demos(demos_path).close()  # a bad file fails here, before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    record: dict[str, Any] = {"format": "pih-dagger", "format_version": 1, "settings": cfg.to_dict(),
+                              "demos": str(demos_path), "rounds": []}
+    data, added = demos_path, []
+    for r in range(cfg.rounds + 1):
+        run_dir = out / f"round_{r}"
+        done = (run_dir / SUMMARY_FILE).is_file()
+        if r > 0 and done and (out / f"data_{r}.hdf5").is_file():  # a finished round, kept as it is
+            data = out / f"data_{r}.hdf5"
+            new = read_rollouts(data, demos_path)[len(added):]
+            added += new
+            outcomes, seconds = _counts([ep.outcome for ep in new]), float("nan")
+        elif r > 0:
+            done = False
+            start = time.perf_counter()
+            with tqdm(total=cfg.episodes, desc=f"dagger round {r} rollouts", disable=not progress, unit="ep") as bar:
+                new = rollouts(out / f"round_{r - 1}", r, cfg, workers, bar.update)
+            added += [ep for _, ep in new]
+            data = out / f"data_{r}.hdf5"
+            info = {**cfg.to_dict(), "round": r, "policy": str(out / f"round_{r - 1}"),
+                    "rollouts": len(added), "demos": str(demos_path)}
+            write_aggregate(data, demos_path, added, info)
+            outcomes = _counts([ep.outcome for _, ep in new])
+            seconds = time.perf_counter() - start
+        else:
+            outcomes, seconds = {}, 0.0
+        tc = dataclasses.replace(cfg.train, data=data, out=run_dir, resume=done, force=not done)
+        train_fn(tc, progress=progress)
+        summary = read_json(run_dir / SUMMARY_FILE, what="run summary")
+        record["rounds"].append({
+            "round": r, "beta": cfg.beta_of(r) if r else 1.0, "rollout_outcomes": outcomes,
+            "rollout_samples": int(sum(ep.num_samples for ep in added)), "rollout_seconds": None if seconds != seconds else round(seconds, 1),
+            "data": str(data), "run": str(run_dir), "valid_loss": summary.get("valid_loss"),
+            "test_loss": summary.get("test_loss"),
+        })
+        write_json(out / DAGGER_FILE, record)
+    return record
+
+
+def _counts(outcomes: Sequence[str]) -> dict[str, int]:
+    from pih.envs.outcomes import OUTCOMES
+
+    return {o: sum(1 for x in outcomes if x == o) for o in OUTCOMES}

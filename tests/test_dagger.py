@@ -1,0 +1,127 @@
+"""DAgger: the aggregate is a valid demonstration file whose rollout labels are the expert's for
+the states the mixture visited; rounds resume; the rollouts do not depend on the worker count."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pih.dagger import DAGGER_FILE, DaggerConfig, read_rollouts, rollouts, run_dagger
+from pih.data.demos import open_demos
+from pih.data.schema import SPLITS
+from pih.force_expert import ExpertInput, ForceAwareConfig, label
+from pih.train import TrainConfig, train
+
+EPISODES = 3
+MAX_STEP = 0.002
+
+
+def _train_config(demos: Path, out: Path) -> TrainConfig:
+    return TrainConfig(data=demos, controller="resnet+ft", out=out, encoder_weights="random", epochs=1, patience=1,
+                       batch_size=64)
+
+
+@pytest.fixture(scope="module")
+def dagger_run(real_demos: Path, tmp_path_factory: pytest.TempPathFactory, one_torch_thread) -> DaggerConfig:
+    out = tmp_path_factory.mktemp("dagger") / "run"
+    cfg = DaggerConfig(train=_train_config(real_demos, out / "round_0"), out=out, rounds=1, episodes=EPISODES,
+                       beta=0.5, batch=2)
+    run_dagger(cfg, workers=1, progress=False, train_fn=lambda c, progress: train(c, progress=False))
+    return cfg
+
+
+def test_the_aggregate_is_a_valid_file_that_keeps_the_demos(dagger_run: DaggerConfig, real_demos: Path) -> None:
+    with open_demos(real_demos) as demos, open_demos(dagger_run.out / "data_1.hdf5") as agg:
+        assert len(agg.demos) == len(demos.demos) + EPISODES
+        for name in demos.demos:
+            np.testing.assert_array_equal(agg.array(name, "image"), demos.array(name, "image"))
+            np.testing.assert_array_equal(agg.array(name, "actions"), demos.array(name, "actions"))
+        added = [n for n in agg.demos if n not in set(demos.demos)]
+        assert agg.split("train") == demos.split("train") + added  # whatever their outcome
+        for split in ("valid", "test"):
+            assert agg.split(split) == demos.split(split)
+        info = json.loads(agg.attrs["dagger"])
+        assert info["round"] == 1 and info["rollouts"] == EPISODES and info["beta"] == 0.5
+
+
+def test_rollout_labels_are_the_experts_actions_for_the_visited_states(dagger_run: DaggerConfig,
+                                                                       real_demos: Path) -> None:
+    episodes = read_rollouts(dagger_run.out / "data_1.hdf5", real_demos)
+    mixed = 0
+    for ep in episodes:
+        assert ep.executed_actions is not None
+        # the servo's set-point before step t: the tip at rest plus everything executed so far
+        setpoints = ep.ee[0].astype(float) + np.vstack([np.zeros(3), np.cumsum(ep.executed_actions[:-1], axis=0)])
+        tare = ep.ft[0, :3].astype(float)
+        for t in range(ep.num_samples):
+            state = ExpertInput(ee=ep.ee[t].astype(float), setpoint=setpoints[t], ft=ep.ft[t].astype(float),
+                                tare=tare, hole=ep.hole_position)
+            expected, phase = label(state, ForceAwareConfig(), MAX_STEP)
+            np.testing.assert_allclose(ep.actions[t], expected, rtol=0, atol=1e-6)  # 1 um (float32 records)
+        mixed += int(np.any(np.abs(ep.executed_actions - ep.actions) > 1e-6))
+    assert mixed > 0, "with beta 0.5 some executed actions must be the controller's"
+
+
+def test_a_finished_round_is_kept_when_run_again(dagger_run: DaggerConfig) -> None:
+    out = dagger_run.out
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "data_1.hdf5", out / "round_1" / "model.safetensors",
+                                                  out / "round_0" / "model.safetensors")}
+    before = json.loads((out / DAGGER_FILE).read_text())
+
+    def refuse(cfg: TrainConfig, progress: bool) -> Path:
+        assert cfg.resume and not cfg.force, "a finished round must not be retrained"
+        return train(cfg, progress=False)
+
+    after = run_dagger(dagger_run, workers=1, progress=False, train_fn=refuse)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    for b, a in zip(before["rounds"], after["rounds"]):
+        assert {k: v for k, v in a.items() if k != "rollout_seconds"} == \
+               {k: v for k, v in b.items() if k != "rollout_seconds"}
+
+
+def test_beta_one_rolls_out_the_expert_itself(dagger_run: DaggerConfig) -> None:
+    cfg = dataclasses.replace(dagger_run, beta=1.0, episodes=2)
+    pairs = rollouts(dagger_run.out / "round_0", 1, cfg, workers=1)
+    for _, ep in pairs:
+        np.testing.assert_array_equal(ep.executed_actions, ep.actions)
+        assert ep.outcome == "full"
+
+
+def test_rollouts_are_the_same_for_any_worker_count(dagger_run: DaggerConfig) -> None:
+    cfg = dataclasses.replace(dagger_run, episodes=2, batch=1)
+    one = rollouts(dagger_run.out / "round_0", 1, cfg, workers=1)
+    two = rollouts(dagger_run.out / "round_0", 1, cfg, workers=2)
+    assert [i for i, _ in one] == [i for i, _ in two] == [0, 1]
+    for (_, a), (_, b) in zip(one, two):
+        for key in ("ee", "ft", "actions", "executed_actions", "image"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--rounds", "0"], "rounds must be >= 1"),
+    (["--beta", "1.5"], "beta must be in [0, 1]"),
+    (["--episodes", "0"], "episodes per round must be >= 1"),
+])
+def test_bad_settings_are_one_line_and_exit_status_2(flags: list[str], message: str, real_demos: Path,
+                                                     tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from pih.cli import main
+
+    out = tmp_path / "dag"
+    code = main(["dagger", "--data", str(real_demos), "--controller", "resnet", "--out", str(out), *flags])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
+    assert not out.exists()
+
+
+def test_a_missing_demo_file_is_one_line_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from pih.cli import main
+
+    out = tmp_path / "dag"
+    code = main(["dagger", "--data", str(tmp_path / "none.hdf5"), "--controller", "resnet", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert not out.exists()
