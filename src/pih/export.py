@@ -162,6 +162,8 @@ def metadata(policy: "Policy") -> dict[str, str]:
         "trained_with": config.get("provenance"), "exported_with": provenance(),
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    if config.get("augmentation") is not None:  # how the training images were augmented; the graph is the same
+        source["augmentation"] = config["augmentation"]
     return {
         "pih_format": EXPORT_FORMAT, "format_version": str(EXPORT_FORMAT_VERSION),
         "controller": json.dumps(policy.spec.to_dict()), "controller_name": policy.spec.name,

@@ -21,7 +21,11 @@ epoch the valid-split loss, keeping the best weights and stopping after ``patien
 without improvement; the test-split loss of the best weights at the end (and, for comparison
 across horizons, their 1-step loss). With the frozen encoder (default) the image features come from the
 feature cache (:mod:`pih.data.features`) and training is a small MLP problem on in-memory
-tensors; ``finetune=True`` trains the encoder too, on CUDA when available.
+tensors; ``finetune=True`` trains the encoder too, on CUDA when available. ``augment="shift"``
+randomly shifts the training images (:mod:`pih.data.augment`): with the frozen encoder every
+training sample is drawn, each epoch, from its clean features and ``augment_copies`` cached
+features of shifted copies; when fine-tuning, every batch is shifted afresh. Validation and test
+always see the clean images, and the trained policy is the same kind of module either way.
 
 Same config and data give the same weights (seeded initialisation and shuffling, one thread
 count); torch's thread count is the caller's choice.
@@ -42,6 +46,7 @@ import numpy as np
 import torch
 
 from pih.data import features as feats
+from pih.data.augment import AUGMENTATIONS, DEFAULT_COPIES, DEFAULT_PAD, MAX_PAD, random_shift_torch
 from pih.data.demos import SplitArrays
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
@@ -100,6 +105,16 @@ class TrainConfig:
     input_conditioning: str = "none"
     """``clip``: clamp each normalised low-dimensional input to the train split's range, so an
     unseen force saturates (:mod:`pih.policies.conditioning`); ``none``: the paper's recipe."""
+    augment: str = "none"
+    """``shift``: random shift of the training images (replicate padding, random crop back;
+    :mod:`pih.data.augment`); with the frozen encoder each training sample is, each epoch, its
+    clean features or one of ``augment_copies`` cached shifted copies, drawn from the seed's
+    stream; with ``finetune`` every batch is shifted afresh. Evaluation sees clean images.
+    ``none``: the paper's recipe."""
+    augment_copies: int = DEFAULT_COPIES
+    """Shifted copies of the train split whose features are cached (frozen encoder only)."""
+    augment_pad: int = DEFAULT_PAD
+    """Largest shift of ``augment``, pixels per axis (0 to 30; DrQ's 4)."""
     finetune: bool = False
     """Train the image encoder end to end (CUDA when available) instead of using cached features."""
     encoder_store: Path | None = None
@@ -126,6 +141,9 @@ class TrainConfig:
             (self.select in SELECTIONS, f"select must be one of {', '.join(SELECTIONS)}"),
             (self.input_conditioning in INPUT_CONDITIONING,
              f"input conditioning must be one of {', '.join(INPUT_CONDITIONING)}"),
+            (self.augment in AUGMENTATIONS, f"augment must be one of {', '.join(AUGMENTATIONS)}, not {self.augment!r}"),
+            (self.augment_copies >= 1, f"augment copies must be >= 1, not {self.augment_copies}"),
+            (0 <= self.augment_pad <= MAX_PAD, f"augment pad must be 0 to {MAX_PAD} pixels, not {self.augment_pad}"),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]
         for ok, message in checks:
@@ -168,6 +186,9 @@ class TrainingData:
     splits: dict[str, SplitTensors]
     stats: dict[str, torch.Tensor]
     """Train-split tensors the normalisers are fitted on (``image`` features, ``ft``, ``ee``, ``action``)."""
+    train_versions: torch.Tensor | None = None
+    """(C + 1, N, 512) float32: the train split's clean features (version 0) and those of its C
+    cached shifted copies; None without augmentation of cached features."""
 
 
 def array_keys(spec: ControllerSpec, cfg: TrainConfig) -> list[str]:
@@ -192,7 +213,32 @@ def load_data(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
         splits[name] = _to_split_tensors(read, features, cfg)
     train = splits["train"]
     image_stats = feats.split_features(cached, dataset.splits["train"].demos) if cached is not None else None
-    return TrainingData(splits, {"ft": train.ft, "ee": train.ee, "action": train.actions, "image": image_stats})
+    versions = (_train_versions(cfg, dataset, weights, encoder, fingerprint, progress, feature_threads, train.x)
+                if augmentation_record(cfg, spec) is not None and not cfg.finetune else None)
+    return TrainingData(splits, {"ft": train.ft, "ee": train.ee, "action": train.actions, "image": image_stats},
+                        versions)
+
+
+def _train_versions(cfg: TrainConfig, dataset: feats.Dataset, weights: EncoderWeights, encoder: ImageEncoder | None,
+                    fingerprint: str, progress: bool, threads: int | None, clean: torch.Tensor) -> torch.Tensor:
+    """:attr:`TrainingData.train_versions`: ``clean`` (N, 512) stacked on the cached features of
+    the train split's shifted copies (computed once per file, weights, pad and copy)."""
+    copies = feats.augmented_image_features(cfg.data, weights, cfg.augment_copies, cfg.augment_pad, encoder,
+                                            fingerprint, progress, threads=threads)
+    demos = dataset.splits["train"].demos
+    return torch.stack([clean, *(feats.split_features(copy, demos) for copy in copies)])
+
+
+def epoch_train_split(data: TrainingData, generator: torch.Generator) -> SplitTensors:
+    """The train split one epoch trains on: as it is without cached copies; else each sample's
+    image features drawn uniformly from its C + 1 versions (one ``randint`` of N from
+    ``generator``, the run's shuffling stream, before the epoch's shuffle)."""
+    train = data.splits["train"]
+    if data.train_versions is None:
+        return train
+    versions = data.train_versions
+    choice = torch.randint(0, len(versions), (len(train),), generator=generator).to(versions.device)
+    return dataclasses.replace(train, x=versions[choice, torch.arange(len(train), device=versions.device)])
 
 
 def _to_split_tensors(read: SplitArrays, features: torch.Tensor | None, cfg: TrainConfig) -> SplitTensors:
@@ -206,11 +252,17 @@ def _to_split_tensors(read: SplitArrays, features: torch.Tensor | None, cfg: Tra
 Predictor = Callable[[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None], torch.Tensor]
 
 
+ImageAugment = Callable[[torch.Tensor], torch.Tensor]
+"""A training batch's images (B, H, W, 3) uint8 -> augmented images of the same shape."""
+
+
 def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
-               eef: RolloutModel | None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of ``rows`` of ``split``: eq. 2 with horizon ``horizon``."""
+               eef: RolloutModel | None, augment: ImageAugment | None = None) -> torch.Tensor:
+    """Per-sample loss (B,) mm^2 of ``rows`` of ``split``: eq. 2 with horizon ``horizon``;
+    ``augment`` (training only) applied to the rows' images."""
     pick = lambda t: None if t is None else t[rows]  # noqa: E731
-    first = model(pick(split.x), pick(split.ft), pick(split.ee))
+    x = pick(split.x)
+    first = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
     index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
     ee = split.ee[rows] if horizon > 1 else None
     return per_sample_loss(rollout(first, ee, horizon, eef), split.actions[index], mask)
@@ -231,14 +283,15 @@ def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: Rol
 
 
 def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split: SplitTensors, cfg: TrainConfig,
-                eef: RolloutModel | None, generator: torch.Generator) -> float:
-    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2)."""
+                eef: RolloutModel | None, generator: torch.Generator, augment: ImageAugment | None = None) -> float:
+    """One pass over ``split`` in a seeded random order; returns the mean training loss (mm^2).
+    ``augment``: applied to every batch's images (fine-tuning with augmentation)."""
     model.train()
     order = torch.randperm(len(split), generator=generator).to(split.actions.device)
     total = 0.0
     for start in range(0, len(split), cfg.batch_size):
         rows = order[start:start + cfg.batch_size]
-        loss = batch_loss(model, split, rows, cfg.horizon, eef).mean()
+        loss = batch_loss(model, split, rows, cfg.horizon, eef, augment).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -304,12 +357,29 @@ def _resolved_config(cfg: TrainConfig, spec: ControllerSpec) -> dict:
     d["finetune"] = cfg.finetune and spec.image
     if cfg.input_conditioning == "none":  # the paper's recipe: configs as before this option
         d.pop("input_conditioning")
+    if augmentation_record(cfg, spec) is None:  # likewise; and nothing to augment without an image
+        for key in ("augment", "augment_copies", "augment_pad"):
+            d.pop(key)
+    elif d["finetune"]:  # shifted per batch: no copies
+        d.pop("augment_copies")
     return d
+
+
+def augmentation_record(cfg: TrainConfig, spec: ControllerSpec) -> dict | None:
+    """The ``augmentation`` block of config.json and summary.json; None when nothing is augmented
+    (``augment="none"`` or a controller without an image)."""
+    if cfg.augment == "none" or not spec.image:
+        return None
+    record = {"name": cfg.augment, "pad": cfg.augment_pad, "padding": "replicate", "splits": ["train"]}
+    if cfg.finetune:
+        return record | {"applied": "per_batch"}
+    return record | {"applied": "cached_copies", "copies": cfg.augment_copies}
 
 
 def _run_header(cfg: TrainConfig, spec: ControllerSpec, fingerprint: str, weights: EncoderWeights | None,
                 eef_record: dict | None, env_config: dict) -> dict:
-    """The content of config.json."""
+    """The content of config.json (an ``augmentation`` block after ``encoder`` only when augmenting)."""
+    augmentation = augmentation_record(cfg, spec)
     return {
         "format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION,
         "train_config": _resolved_config(cfg, spec),
@@ -318,6 +388,7 @@ def _run_header(cfg: TrainConfig, spec: ControllerSpec, fingerprint: str, weight
                          **({"input_conditioning": cfg.input_conditioning} if cfg.input_conditioning != "none" else {})},
         "encoder": None if weights is None else {"weights": weights.spec, "weights_id": weights.weights_id,
                                                  "finetune": cfg.finetune},
+        **({"augmentation": augmentation} if augmentation is not None else {}),
         "loss": {"horizon": cfg.horizon, "unit": LOSS_UNIT,
                  "equation": "paper eq. 2 (K=1: eq. 1), windows masked at episode ends"},
         "dataset": {"path": str(cfg.data), "fingerprint": fingerprint},
@@ -437,6 +508,8 @@ class _Run:
     generator: torch.Generator
     data: TrainingData
     eef_net: ControllerNet | None
+    augment: ImageAugment | None = None
+    """The per-batch image augmentation (fine-tuning with ``augment``), else None."""
 
     @property
     def eef(self) -> RolloutModel | None:
@@ -467,10 +540,20 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     data = load_data(cfg, spec, dataset, weights, encoder, fingerprint, progress, feature_threads)
     model = _build_model(cfg, spec, encoder, data).to(device)
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
+    if data.train_versions is not None:
+        data.train_versions = data.train_versions.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
                                  fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x
     generator = torch.Generator().manual_seed(cfg.seed)
-    return _Run(cfg, spec, model, optimizer, generator, data, eef_net.to(device) if eef_net is not None else None)
+    return _Run(cfg, spec, model, optimizer, generator, data, eef_net.to(device) if eef_net is not None else None,
+                _batch_augment(cfg, spec, generator))
+
+
+def _batch_augment(cfg: TrainConfig, spec: ControllerSpec, generator: torch.Generator) -> ImageAugment | None:
+    """Random shift of each fine-tuning batch, offsets from the run's ``generator``; None otherwise."""
+    if not cfg.finetune or augmentation_record(cfg, spec) is None:
+        return None
+    return lambda images: random_shift_torch(images, cfg.augment_pad, generator)
 
 
 def learning_rate(cfg: TrainConfig, epoch: int) -> float:
@@ -484,7 +567,8 @@ def _epoch(run: _Run, loop: LoopState, best: dict[str, torch.Tensor]) -> dict[st
     start = time.perf_counter()
     for group in run.optimizer.param_groups:
         group["lr"] = learning_rate(run.cfg, loop.epoch + 1)
-    train_loss = train_epoch(run.model, run.optimizer, run.data.splits["train"], run.cfg, run.eef, run.generator)
+    train = epoch_train_split(run.data, run.generator)
+    train_loss = train_epoch(run.model, run.optimizer, train, run.cfg, run.eef, run.generator, run.augment)
     valid = run.data.splits["valid"]
     valid_loss = evaluate(run.model, valid, run.cfg.horizon, run.eef)
     valid_1step = valid_loss if run.cfg.horizon == 1 else evaluate(run.model, valid, 1, None)
@@ -570,6 +654,8 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
         "samples": {k: len(v) for k, v in run.data.splits.items()},
         "train_seconds": sum(h["seconds"] for h in loop.history),
     }
+    if (augmentation := augmentation_record(cfg, run.spec)) is not None:
+        summary["augmentation"] = augmentation
     plot_loss_curve(out, loop.history, loop.best_epoch, f"{run.spec.name}, K={cfg.horizon}")
     write_json(out / SUMMARY_FILE, summary)
     (out / STATE_FILE).unlink(missing_ok=True)

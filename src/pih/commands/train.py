@@ -14,11 +14,11 @@ if TYPE_CHECKING:
     from pih.train import TrainConfig
 
 DEFAULTS = {"horizon": 1, "seed": 0, "encoder_weights": "sim", "epochs": 100, "batch_size": 256, "lr": 1e-3,
-            "patience": 15, "select": "horizon"}
+            "patience": 15, "select": "horizon", "augment": "none", "augment_copies": 4, "augment_pad": 4}
 """TrainConfig's defaults as quoted by ``--help`` (a test keeps them equal)."""
 
 _OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience", "select",
-             "input_conditioning")
+             "input_conditioning", "augment", "augment_copies", "augment_pad")
 """Flags passed to TrainConfig only when given."""
 
 
@@ -54,6 +54,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--input-conditioning", choices=("none", "clip"),
                    help="clip: clamp each normalised F/T and tip input to the training split's range, so an unseen "
                         "force saturates instead of extrapolating (default: none, the paper's recipe)")
+    p.add_argument("--augment", metavar="NAME",
+                   help="shift: random shift of the training images (replicate padding, random crop back to the "
+                        "image size, as DrQ); with the frozen encoder the features of --augment-copies shifted copies "
+                        "of the training split are cached once and each sample uses, each epoch, its clean features "
+                        "or one copy; with --finetune every batch is shifted afresh; validation, test and the "
+                        f"trained policy see clean images (default: {DEFAULTS['augment']}, the paper's recipe)")
+    p.add_argument("--augment-copies", type=int, metavar="C",
+                   help="shifted copies of the training split whose features are cached, frozen encoder only; each "
+                        f"costs one feature pass over the training images (default: {DEFAULTS['augment_copies']})")
+    p.add_argument("--augment-pad", type=int, metavar="P",
+                   help=f"largest shift in pixels, 0 to 30 (default: {DEFAULTS['augment_pad']})")
     p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")

@@ -7,6 +7,10 @@ tensor per demo (``demo_<i>``). The cache key is the SHA-256 of the file's bytes
 ``weights_id`` and :data:`pih.policies.encoders.ENCODER_ARCH`; a changed file or other weights
 never reads stale features.
 
+Augmented copies (``pih train --augment shift``, :mod:`pih.data.augment`) are cached beside
+them, one file per copy of the train split (:func:`augmented_image_features`): the clean entry is
+the same file with or without augmentation, and a run with more copies reuses the fewer ones.
+
 Files are read through :mod:`pih.data.demos` (``open_demos`` validates them; every problem is a
 one-line :class:`PihError`); :func:`read_dataset` is the trainer's one read of the arrays
 (one open and validation for all three splits; ``load_split`` opens the file per split).
@@ -16,17 +20,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
 
+from pih.data import augment
 from pih.data.demos import DemoFile, SplitArrays, open_demos
 from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import atomic_path, locked, remove_stale
 from pih.paths import cache_dir
-from pih.policies.encoders import ENCODER_ARCH, EncoderWeights, ImageEncoder, file_sha256, inference_encoder
+from pih.policies.encoders import (ENCODER_ARCH, EncoderWeights, ImageEncoder, InferenceFn, file_sha256,
+                                   inference_encoder)
 from pih.threads import torch_threads
 
 
@@ -83,31 +89,93 @@ def image_features(path: Path, weights: EncoderWeights, encoder: ImageEncoder | 
     path = Path(path)
     fingerprint = fingerprint or dataset_fingerprint(path)
     target = feature_cache_path(fingerprint, weights)
+    compute = lambda: compute_image_features(path, encoder or weights.build(), progress, batch_size)  # noqa: E731
+    return _cached_features(target, compute, lambda: _cache_info(path, fingerprint, weights), threads)
+
+
+def augmented_feature_cache_path(fingerprint: str, weights: EncoderWeights, pad: int, copy: int) -> Path:
+    """Where copy ``copy`` (0-based) of the train split's features, shifted by up to ``pad``
+    pixels, is cached: the clean entry's name with ``-shift<pad>-copy<copy>``."""
+    clean = feature_cache_path(fingerprint, weights)
+    return clean.with_name(f"{clean.stem}-shift{pad}-copy{copy}{clean.suffix}")
+
+
+def augmented_image_features(path: Path, weights: EncoderWeights, copies: int, pad: int,
+                             encoder: ImageEncoder | None = None, fingerprint: str | None = None,
+                             progress: bool = True, batch_size: int = 256,
+                             threads: int | None = None) -> list[dict[str, torch.Tensor]]:
+    """Features (T, 512) float32 of ``copies`` randomly shifted copies of every train-split
+    demo's images, keyed by demo name, one dict per copy.
+
+    Copy ``c`` of demo ``i`` is :func:`pih.data.augment.random_shift` of its images (pad ``pad``)
+    under :func:`pih.data.augment.copy_rng` (fingerprint, ``c``, ``pad``, ``i``): the same for
+    every run and training seed. Each copy is its own cache entry
+    (:func:`augmented_feature_cache_path`), read when present, else computed like
+    :func:`image_features` (lock, atomic write; ``encoder`` built from ``weights`` once when None).
+    Only the train split: evaluation sees clean features.
+    """
+    path = Path(path)
+    fingerprint = fingerprint or dataset_fingerprint(path)
+    with open_demos(path) as demos:
+        names = demos.split("train")
+        image_shape = tuple(demos.array(names[0], "image").shape[1:])
+    built: list[tuple[ImageEncoder, InferenceFn]] = []  # traced once, on the first copy computed
+
+    def compute(copy: int) -> dict[str, torch.Tensor]:
+        if not built:
+            module = encoder or weights.build()
+            built.append((module, inference_encoder(module, image_shape)[0]))
+        return compute_image_features(path, built[0][0], progress, batch_size, names=names,
+                                      transform=_shifted(fingerprint, copy, pad), inference=built[0][1],
+                                      desc=f"image features, shifted copy {copy + 1}/{copies}")
+
+    def info(copy: int) -> dict:
+        record = {"name": "shift", "pad": pad, "copy": copy, "split": "train", "padding": "replicate"}
+        return _cache_info(path, fingerprint, weights) | {"augmentation": record}
+
+    return [_cached_features(augmented_feature_cache_path(fingerprint, weights, pad, c),
+                             lambda c=c: compute(c), lambda c=c: info(c), threads) for c in range(copies)]
+
+
+def _shifted(fingerprint: str, copy: int, pad: int) -> "ImageTransform":
+    """The transform of copy ``copy``: each demo's images randomly shifted under its own stream."""
+    def transform(name: str, images: np.ndarray) -> np.ndarray:
+        return augment.random_shift(images, pad, augment.copy_rng(fingerprint, copy, pad, demo_index(name)))
+    return transform
+
+
+def _cached_features(target: Path, compute: Callable[[], dict[str, torch.Tensor]], info: Callable[[], dict],
+                     threads: int | None) -> dict[str, torch.Tensor]:
+    """The cache entry ``target``: read when present; else computed on ``threads`` torch threads
+    (None: as they are) under a lock on ``<target>.lock`` and written with ``info()`` as metadata."""
     if not target.is_file():
         with locked(target.with_name(target.name + ".lock")):
             if not target.is_file():
                 remove_stale(target)
                 with torch_threads(threads):
-                    features = compute_image_features(path, encoder or weights.build(), progress, batch_size)
-                _save_features(target, features, path, fingerprint, weights)
+                    features = compute()
+                _save_features(target, features, info())
                 return features
     from safetensors.torch import load_file
 
     return load_file(str(target))
 
 
-def _save_features(target: Path, features: dict[str, torch.Tensor], source: Path, fingerprint: str,
-                   weights: EncoderWeights) -> None:
-    """Write the cache entry; its metadata (one ``pih`` key of sorted JSON, so the bytes do not
-    depend on safetensors' map order) names the dataset, the weights and what computed them."""
+def _cache_info(source: Path, fingerprint: str, weights: EncoderWeights) -> dict:
+    """What a cache entry's metadata names: the dataset, the weights and what computed them."""
+    from pih.provenance import provenance
+
+    return {"dataset": str(source), "dataset_fingerprint": fingerprint, "weights": weights.spec,
+            "weights_id": weights.weights_id, "arch": ENCODER_ARCH, "provenance": provenance()}
+
+
+def _save_features(target: Path, features: dict[str, torch.Tensor], info: dict) -> None:
+    """Write the cache entry; its metadata is one ``pih`` key of sorted JSON of ``info`` (so the
+    bytes do not depend on safetensors' map order)."""
     import json
 
     from safetensors.torch import save_file
 
-    from pih.provenance import provenance
-
-    info = {"dataset": str(source), "dataset_fingerprint": fingerprint, "weights": weights.spec,
-            "weights_id": weights.weights_id, "arch": ENCODER_ARCH, "provenance": provenance()}
     with atomic_path(target) as tmp:
         save_file({k: v.contiguous() for k, v in features.items()}, str(tmp),
                   metadata={"pih": json.dumps(info, sort_keys=True)})
@@ -119,13 +187,19 @@ def _masked_demos(demos: DemoFile) -> list[str]:
     return [n for n in demos.demos if n in names]
 
 
-def _image_batches(demos: DemoFile, batch_size: int) -> Iterator[tuple[list[tuple[str, int]], np.ndarray]]:
-    """Yield ``(owners, images)``: (B, H, W, 3) uint8 batches of whole demos and, per contributing
-    demo, its name and row count."""
+ImageTransform = Callable[[str, np.ndarray], np.ndarray]
+"""(demo name, its images (T, H, W, 3) uint8) -> images of the same shape, before encoding."""
+
+
+def _image_batches(demos: DemoFile, batch_size: int, names: Sequence[str],
+                   transform: ImageTransform | None = None) -> Iterator[tuple[list[tuple[str, int]], np.ndarray]]:
+    """Yield ``(owners, images)``: (B, H, W, 3) uint8 batches of whole demos ``names`` (each
+    through ``transform`` when given) and, per contributing demo, its name and row count."""
     owners: list[tuple[str, int]] = []
     buffer: list[np.ndarray] = []
-    for name in _masked_demos(demos):
+    for name in names:
         images = demos.array(name, "image")
+        images = transform(name, images) if transform is not None else images
         owners.append((name, len(images)))
         buffer.append(images)
         if sum(n for _, n in owners) >= batch_size:
@@ -136,8 +210,12 @@ def _image_batches(demos: DemoFile, batch_size: int) -> Iterator[tuple[list[tupl
 
 
 def compute_image_features(path: Path, encoder: ImageEncoder, progress: bool = True,
-                           batch_size: int = 256) -> dict[str, torch.Tensor]:
-    """Run ``encoder`` (eval mode, inference mode, CPU) over every masked demo's images.
+                           batch_size: int = 256, names: Sequence[str] | None = None,
+                           transform: ImageTransform | None = None, inference: InferenceFn | None = None,
+                           desc: str = "image features") -> dict[str, torch.Tensor]:
+    """Run ``encoder`` (eval mode, inference mode, CPU) over every masked demo's images (or
+    those of ``names``, each through ``transform`` when given). ``inference``: ``encoder``'s
+    :func:`~pih.policies.encoders.inference_encoder` when the caller has traced it already.
 
     Through :func:`~pih.policies.encoders.inference_encoder` (oneDNN's frozen inference path,
     equal to eager PyTorch to ~1e-6; eager when that path is unavailable).
@@ -146,10 +224,11 @@ def compute_image_features(path: Path, encoder: ImageEncoder, progress: bool = T
 
     out: dict[str, torch.Tensor] = {}
     with open_demos(path) as demos, torch.inference_mode():
-        total = sum(demos.num_samples(n) for n in _masked_demos(demos))
-        bar = tqdm(total=total, desc="image features", unit="img", disable=not progress, leave=False)
-        encoder_fn = None
-        for owners, images in _image_batches(demos, batch_size):
+        names = _masked_demos(demos) if names is None else list(names)
+        total = sum(demos.num_samples(n) for n in names)
+        bar = tqdm(total=total, desc=desc, unit="img", disable=not progress, leave=False)
+        encoder_fn = inference
+        for owners, images in _image_batches(demos, batch_size, names, transform):
             if encoder_fn is None:  # traced at the file's image size
                 encoder_fn, _ = inference_encoder(encoder, images.shape[1:])
             feats = torch.cat([encoder_fn(torch.from_numpy(chunk)) for chunk in _chunks(images, batch_size)])
