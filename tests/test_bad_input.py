@@ -136,6 +136,13 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "zero-episodes-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--episodes", "0", "--out",
                                            str(i.tmp / "study"), "--no-progress"], "episodes must be >= 1", None),
     "horizon-0": (_train("{i.demos}", "--horizon", "0"), "horizon must be >= 1", None),
+    "chunk-0": (_train("{i.demos}", "--chunk", "0"), "chunk must be >= 1", None),
+    "chunk-exec-without-chunk": (_train("{i.demos}", "--chunk-exec", "receding"),
+                                 "chunk exec and chunk decay need chunk > 1", None),
+    "chunk-decay-with-receding": (_train("{i.demos}", "--chunk", "3", "--chunk-exec", "receding", "--chunk-decay", "1"),
+                                  "receding horizon takes none", None),
+    "chunk-with-horizon-2": (_train("{i.demos}", "--horizon", "2", "--chunk", "3"),
+                             "chunk 3 with horizon 2 is refused: a chunked head predicts its own window", None),
     # no working OpenGL backend (a process of its own: the backend is chosen when pih is imported)
     "no-opengl-collect": (lambda i: ["collect", "--episodes", "2", "--workers", "1", "--out", str(i.tmp / "d.hdf5"),
                                      "--no-progress"], "no working OpenGL backend", NO_GL),

@@ -17,7 +17,9 @@ How a run is organised (and why its results never depend on the number of worker
 The policy side is a :class:`BatchPolicy` (``act(obs batch) -> (B, 3)`` actions), built inside the
 worker from a picklable :class:`PolicySource`; a checkpoint (:class:`CheckpointSource`), the scripted
 expert (:class:`ExpertSource`, a privileged reference and a test double) and any callable on a batch
-(:class:`StatelessPolicy`, e.g. an ONNX session) fit.
+(:class:`StatelessPolicy`, e.g. an ONNX session) fit. A chunked head (``pih train --chunk H``) acts
+through :class:`pih.policies.chunking.ChunkedPolicy`, which keeps per episode what its earlier
+chunks said and so is reset at every episode's start.
 
 The record (``docs/ARCHITECTURE.md``, "Evaluation record") is a JSON-able dict; timings live under
 ``timing`` only, so two runs with the same settings compare equal once it is dropped.
@@ -219,7 +221,7 @@ class ExpertSource:
 
 
 class _CheckpointPolicy:
-    """A loaded :class:`pih.policies.policy.Policy` acting on batches."""
+    """A loaded :class:`pih.policies.policy.Policy` with a one-action head acting on batches (stateless)."""
 
     def __init__(self, policy: Any, keys: tuple[str, ...]) -> None:
         self._act = policy.fast_actions()  # oneDNN's frozen encoder path, as the training features
@@ -260,9 +262,14 @@ class CheckpointSource:
         return "ee" not in self.keys()
 
     def load(self) -> BatchPolicy:
+        """The checkpoint on oneDNN's frozen encoder path; a chunked head through its chunk executor."""
+        from pih.policies.chunking import ChunkedPolicy
         from pih.policies.policy import Policy
 
-        return _CheckpointPolicy(Policy.load(self.run_dir), self.keys())
+        policy = Policy.load(self.run_dir)
+        if policy.chunking.size > 1:
+            return ChunkedPolicy(policy.fast_actions(), self.keys(), policy.chunking)
+        return _CheckpointPolicy(policy, self.keys())
 
 
 def read_checkpoint_config(run_dir: Path) -> dict:

@@ -9,16 +9,20 @@ environment (no preprocessing outside the graph); the batch axis is dynamic:
 - ``image`` (B, 60, 60, 3) uint8 RGB, as the wrist camera gives it;
 - ``ft`` (B, 6) float32, N and N*m, sensor frame;
 - ``ee`` (B, 3) float32, m, peg tip in the base frame;
-- output ``action`` (B, 3) float32, m, base frame (the set-point change the env clips to 2 mm).
+- output ``action`` (B, 3) float32, m, base frame (the set-point change the env clips to 2 mm);
+  for a chunked head (``pih train --chunk H``) the chunk of the next H actions (B, H, 3), executed
+  by :mod:`pih.policies.chunking` as the metadata's ``chunking`` says (present only then).
 
 The model's ``metadata_props`` say what it is (:data:`META_KEYS`): the controller spec (name,
 keys, goal independence), the environment config of the training data (JSON of
-``EnvConfig.to_dict()``), and provenance (checkpoint, weights hash, dataset fingerprint, versions).
+``EnvConfig.to_dict()``), and provenance (checkpoint, weights hash, dataset fingerprint, versions);
+a chunked head's ``chunking`` (JSON of :meth:`pih.policies.chunking.ChunkSpec.to_dict`).
 
 :class:`OnnxPolicy` runs the file with ONNX Runtime alone (numpy in, numpy out, no torch) behind
 the interface of :class:`pih.policies.policy.Policy`: ``select_action`` / ``select_actions``,
-``spec``, ``env_config``. :class:`OnnxSource` is the same file as a
-:class:`pih.evaluate.PolicySource`, for closed-loop evaluation of the exact exported artefact.
+``spec``, ``env_config``, ``chunking``. :class:`OnnxSource` is the same file as a
+:class:`pih.evaluate.PolicySource`, for closed-loop evaluation of the exact exported artefact (a
+chunked file through the same chunk executor as its checkpoint).
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from pih.errors import PihError
-from pih.policies.registry import LOW_DIM_KEYS, ControllerSpec
+from pih.policies.chunking import ChunkSpec
+from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec
 
 if TYPE_CHECKING:
     import torch
@@ -52,7 +57,10 @@ DTYPES: dict[str, type] = {"image": np.uint8, "ft": np.float32, "ee": np.float32
 """Input dtype per observation key (the environment's)."""
 META_KEYS = ("pih_format", "format_version", "controller", "controller_name", "goal_independent", "inputs",
              "env_config", "provenance", "units")
-"""Keys of the model's ``metadata_props`` (values are strings; JSON where structured)."""
+"""Keys of the model's ``metadata_props`` (values are strings; JSON where structured); a chunked
+head's file has :data:`CHUNK_KEY` too."""
+CHUNK_KEY = "chunking"
+"""Metadata key of a chunked head's :class:`ChunkSpec` (JSON); absent: one action per prediction."""
 UNITS = "image uint8 RGB (B,H,W,3); ft float32 N, N*m (B,6); ee float32 m base frame (B,3) -> action float32 m base frame (B,3)"
 PARITY_TOLERANCE = 1e-5
 """Largest |ONNX Runtime - PyTorch| action difference (m) :func:`export` accepts on its check inputs."""
@@ -142,7 +150,9 @@ def onnx_bytes(policy: "Policy", opset: int = OPSET) -> bytes:
             opset_version=opset, do_constant_folding=True, dynamo=False,
         )
     model = onnx.load_from_string(buffer.getvalue())
-    model.producer_name, model.doc_string = "pih", f"pih controller {policy.spec.name}: {UNITS}"
+    chunk = policy.chunking.size
+    units = UNITS if chunk == 1 else UNITS.replace("(B,3)", f"chunk of the next {chunk} actions (B,{chunk},3)")
+    model.producer_name, model.doc_string = "pih", f"pih controller {policy.spec.name}: {units}"
     onnx.helper.set_model_props(model, metadata(policy))
     onnx.checker.check_model(model, full_check=True)
     return model.SerializeToString()
@@ -162,11 +172,13 @@ def metadata(policy: "Policy") -> dict[str, str]:
         "trained_with": config.get("provenance"), "exported_with": provenance(),
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    chunking = policy.chunking
     return {
         "pih_format": EXPORT_FORMAT, "format_version": str(EXPORT_FORMAT_VERSION),
         "controller": json.dumps(policy.spec.to_dict()), "controller_name": policy.spec.name,
         "goal_independent": json.dumps(policy.spec.goal_independent), "inputs": json.dumps(list(policy.spec.keys)),
         "env_config": json.dumps(policy.env_config), "provenance": json.dumps(source), "units": UNITS,
+        **({CHUNK_KEY: json.dumps(chunking.to_dict())} if chunking.size > 1 else {}),
     }
 
 
@@ -184,7 +196,7 @@ def check_inputs(spec: ControllerSpec, image_shape: tuple[int, int, int], batch:
 
 
 def max_abs_diff(policy: "Policy", onnx_policy: "OnnxPolicy", batch: Mapping[str, np.ndarray]) -> float:
-    """Largest absolute difference (m) between the two policies' actions on ``batch``."""
+    """Largest absolute difference (m) between the two policies' actions (or chunks) on ``batch``."""
     return float(np.max(np.abs(policy.select_actions(batch) - onnx_policy.select_actions(batch))))
 
 
@@ -236,8 +248,10 @@ class OnnxPolicy:
 
     ``spec`` (:class:`ControllerSpec`), ``env_config`` (the training data's
     ``EnvConfig.to_dict()``), ``metadata`` (all ``metadata_props``, JSON values decoded),
-    ``keys`` (the graph's inputs). Raises :class:`PihError` for a missing file, a file that is
-    not ONNX, or an ONNX model that was not written by :func:`export`.
+    ``keys`` (the graph's inputs), ``chunking`` (:class:`ChunkSpec`; a chunked head's
+    ``select_actions`` gives chunks (B, H, 3), executed by :mod:`pih.policies.chunking`). Raises
+    :class:`PihError` for a missing file, a file that is not ONNX, or an ONNX model that was not
+    written by :func:`export`.
     """
 
     def __init__(self, path: str | Path, threads: int | None = None, optimization: str = "all") -> None:
@@ -252,6 +266,8 @@ class OnnxPolicy:
         if set(self.keys) != set(self.spec.keys):
             raise PihError(f"{self.path}: graph inputs {list(self.keys)} differ from the controller's keys {list(self.spec.keys)}")
         self._image_shape = _image_shape(self.env_config)
+        self.chunking: ChunkSpec = _read_chunking(self.metadata, self._session, self.path)
+        """The head's chunk and its execution (metadata ``chunking``; absent: a chunk of 1)."""
         self.precision: str = str(self.metadata.get("precision", "fp32"))
         """``fp32`` (:func:`export`) or ``int8`` (:mod:`pih.quantize`)."""
 
@@ -265,13 +281,15 @@ class OnnxPolicy:
         return self.spec.goal_independent
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        """Action (3,) float32, metres, for one observation dict (``image``, ``ft``, ``ee``)."""
+        """Action (3,) float32, metres, for one observation dict (``image``, ``ft``, ``ee``);
+        a chunked head's chunk (H, 3)."""
         self._require(obs)
         return self._run({k: np.asarray(obs[k])[None] for k in self.keys}, 1)[0]
 
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
-        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required."""
+        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required.
+        A chunked head gives chunks (B, H, 3)."""
         self._require(obs)
         arrays = {k: np.asarray(obs[k]) for k in self.keys}
         return self._run(arrays, len(arrays[self.keys[0]]))
@@ -313,11 +331,27 @@ def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
         if version > EXPORT_FORMAT_VERSION:
             raise ValueError(f"format_version {version} is newer than this pih ({EXPORT_FORMAT_VERSION})")
         decoded = {k: json.loads(props[k]) for k in ("controller", "goal_independent", "inputs", "env_config", "provenance")}
+        if CHUNK_KEY in props:  # a chunked head's file only
+            decoded[CHUNK_KEY] = json.loads(props[CHUNK_KEY])
         if not isinstance(decoded["env_config"], dict):
             raise ValueError("env_config is not an object")
     except (KeyError, ValueError, TypeError) as exc:
         raise PihError(f"{path}: malformed pih metadata ({type(exc).__name__}: {exc}); export it again") from exc
     return {**props, **decoded}
+
+
+def _read_chunking(metadata: Mapping[str, Any], session: Any, path: Path) -> ChunkSpec:
+    """The file's :class:`ChunkSpec`, checked against the graph's output shape (H, 3) per row."""
+    try:
+        spec = ChunkSpec.from_dict(metadata.get(CHUNK_KEY))
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise PihError(f"{path}: malformed chunking metadata ({exc}); export it again") from exc
+    want = [ACTION_DIM] if spec.size == 1 else [spec.size, ACTION_DIM]
+    have = list(session.get_outputs()[0].shape[1:])
+    if all(isinstance(d, int) for d in have) and have != want:  # (symbolic dims: nothing to compare)
+        raise PihError(f"{path}: the graph's output {session.get_outputs()[0].shape} does not match its chunking "
+                       f"metadata (chunk {spec.size}); export it again")
+    return spec
 
 
 # ------------------------------------------------------------------------------------ evaluation
@@ -362,6 +396,9 @@ class OnnxSource:
 
     def load(self):
         from pih.evaluate import StatelessPolicy
+        from pih.policies.chunking import ChunkedPolicy
 
         policy = OnnxPolicy(self.path, self.threads)
+        if policy.chunking.size > 1:
+            return ChunkedPolicy(policy.select_actions, policy.spec.keys, policy.chunking)
         return StatelessPolicy(policy.select_actions, policy.spec.keys)

@@ -111,7 +111,7 @@ def action_error(reference: object, candidate: object, observations: Mapping[str
     policies have ``select_actions``."""
     a = np.asarray(reference.select_actions(observations), dtype=float)
     b = np.asarray(candidate.select_actions(observations), dtype=float)
-    err = np.abs(a - b).max(axis=1) * 1000.0
+    err = np.abs(a - b).reshape(len(a), -1).max(axis=1) * 1000.0  # (a chunked head: over its whole chunk)
     return ActionError(float(err.max()), float(np.percentile(err, 99)), float(err.mean()), len(err))
 
 

@@ -3,7 +3,8 @@
 :func:`train` takes a :class:`TrainConfig` and writes a run folder (``docs/ARCHITECTURE.md``):
 
 - ``config.json``: the resolved config, the controller spec, the architecture, the encoder
-  weights, the dataset's env config and fingerprint, the EEf used (K > 1), provenance.
+  weights, the dataset's env config and fingerprint, the EEf used (K > 1), the ``chunking`` of a
+  chunked head (H > 1), provenance.
 - ``model.safetensors``: the best-on-validation :class:`~pih.policies.controllers.PolicyModule`
   (feature MLP, head, normalisation buffers; the encoder too when fine-tuned, else a frozen
   encoder is stored once by content, :mod:`pih.policies.encoder_store`), enough to act with
@@ -14,6 +15,11 @@
 - ``state.safetensors`` while running: model, best model, optimizer and shuffling RNG state after
   the last finished epoch (JSON bookkeeping in its metadata), written atomically every epoch so
   ``resume=True`` continues exactly where an interrupted run stopped; deleted at the end.
+
+Action chunking (``chunk`` H > 1, :mod:`pih.policies.chunking`): the head predicts a_t .. a_{t+H-1}
+from o_t and the loss is their mean squared error (mm^2) against the same demonstration's H
+labels, masked past the episode's end (the K-step windows with K = H); it replaces the EEf
+rollout, so H > 1 with K > 1 is refused. The 1-step loss is the chunk's first action's.
 
 Training: the file's train split; normalisation statistics from it; Adam on the loss of
 :mod:`pih.policies.losses` (mm^2) with a cosine learning-rate decay over ``epochs``; after every
@@ -45,11 +51,12 @@ from pih.data import features as feats
 from pih.data.demos import SplitArrays
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
+from pih.policies.chunking import CHUNK_EXECUTIONS, DEFAULT_DECAY, ChunkSpec
 from pih.policies.conditioning import INPUT_CONDITIONING
 from pih.policies.controllers import ControllerNet, ControllerSpec, PolicyModule, build_net, get_controller
 from pih.policies.encoder_store import store_encoder
 from pih.policies.encoders import EncoderWeights, ImageEncoder, file_sha256, resolve_encoder_weights
-from pih.policies.losses import LOSS_UNIT, RolloutModel, freeze, per_sample_loss, rollout, windows
+from pih.policies.losses import LOSS_UNIT, RolloutModel, freeze, per_sample_loss, predicted_window, windows
 from pih.policies.policy import CONFIG_FILE, MODEL_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, Policy
 from pih.provenance import provenance
 
@@ -100,6 +107,16 @@ class TrainConfig:
     input_conditioning: str = "none"
     """``clip``: clamp each normalised low-dimensional input to the train split's range, so an
     unseen force saturates (:mod:`pih.policies.conditioning`); ``none``: the paper's recipe."""
+    chunk: int = 1
+    """Action chunking (ACT-style): the head predicts the next ``chunk`` actions from o_t, trained on
+    the demonstration's next ``chunk`` labels (masked past its end); 1: the paper's one-action head.
+    Needs ``horizon`` 1 (a chunk is its own window; no EEf rollout)."""
+    chunk_exec: str = "ensemble"
+    """How a chunk is executed (:mod:`pih.policies.chunking`): ``ensemble`` (ACT's temporal
+    ensembling, the network every step) or ``receding`` (H actions, then predict again). Needs ``chunk`` > 1."""
+    chunk_decay: float = DEFAULT_DECAY
+    """ACT's ``M`` of temporal ensembling: weights ``exp(-M * i)``, i = 0 the oldest prediction.
+    Needs ``chunk`` > 1 and ``chunk_exec`` ``ensemble``."""
     finetune: bool = False
     """Train the image encoder end to end (CUDA when available) instead of using cached features."""
     encoder_store: Path | None = None
@@ -126,11 +143,36 @@ class TrainConfig:
             (self.select in SELECTIONS, f"select must be one of {', '.join(SELECTIONS)}"),
             (self.input_conditioning in INPUT_CONDITIONING,
              f"input conditioning must be one of {', '.join(INPUT_CONDITIONING)}"),
+            *self._chunk_checks(),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]
         for ok, message in checks:
             if not ok:
                 raise PihError(f"invalid training setting: {message}")
+
+    def _chunk_checks(self) -> list[tuple[bool, str]]:
+        return [
+            (isinstance(self.chunk, int) and self.chunk >= 1, "chunk must be >= 1"),
+            (self.chunk_exec in CHUNK_EXECUTIONS, f"chunk exec must be one of {', '.join(CHUNK_EXECUTIONS)}"),
+            (math.isfinite(self.chunk_decay), "chunk decay must be a finite number"),
+            (self.chunk == 1 or self.horizon == 1,
+             f"chunk {self.chunk} with horizon {self.horizon} is refused: a chunked head predicts its own "
+             "window and takes no EEf rollout (use horizon 1)"),
+            (self.chunk != 1 or (self.chunk_exec, self.chunk_decay) == ("ensemble", DEFAULT_DECAY),
+             "chunk exec and chunk decay need chunk > 1 (a chunk of 1 is executed as predicted)"),
+            (self.chunk_exec == "ensemble" or self.chunk_decay == DEFAULT_DECAY,
+             "chunk decay weighs temporal ensembling; receding horizon takes none"),
+        ]
+
+    @property
+    def window(self) -> int:
+        """Steps of the loss window: K of eq. 2, or the chunk H of a chunked head (one of them is 1)."""
+        return max(self.horizon, self.chunk)
+
+    @property
+    def chunking(self) -> ChunkSpec:
+        """The head's chunk and its execution, as config.json records it."""
+        return ChunkSpec(self.chunk, self.chunk_exec, self.chunk_decay)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -146,7 +188,8 @@ SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 class SplitTensors:
     """One split in memory. ``x``: image features (N, 512) float32 (frozen encoder), images
     (N, H, W, 3) uint8 (finetune) or None; ``ft`` (N, 6); ``ee`` (N, 3) m; ``actions`` (N, 3) m;
-    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``)."""
+    ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``;
+    K is the run's loss window, the chunk H for a chunked head)."""
 
     x: torch.Tensor | None
     ft: torch.Tensor | None
@@ -197,7 +240,7 @@ def load_data(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
 
 def _to_split_tensors(read: SplitArrays, features: torch.Tensor | None, cfg: TrainConfig) -> SplitTensors:
     arrays = {k: torch.from_numpy(v) for k, v in read.arrays.items()}
-    index, mask = windows(torch.from_numpy(np.diff(read.starts)), cfg.horizon)
+    index, mask = windows(torch.from_numpy(np.diff(read.starts)), cfg.window)
     x = arrays.get("image") if cfg.finetune else features
     return SplitTensors(x, arrays.get("ft"), arrays.get("ee"), arrays["actions"].float(), index, mask)
 
@@ -208,12 +251,13 @@ Predictor = Callable[[torch.Tensor | None, torch.Tensor | None, torch.Tensor | N
 
 def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
                eef: RolloutModel | None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of ``rows`` of ``split``: eq. 2 with horizon ``horizon``."""
+    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` over a window of ``horizon`` steps: eq. 2
+    (one predicted action rolled out by ``eef``), or a chunked head's first ``horizon`` actions."""
     pick = lambda t: None if t is None else t[rows]  # noqa: E731
-    first = model(pick(split.x), pick(split.ft), pick(split.ee))
+    prediction = model(pick(split.x), pick(split.ft), pick(split.ee))
     index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
-    ee = split.ee[rows] if horizon > 1 else None
-    return per_sample_loss(rollout(first, ee, horizon, eef), split.actions[index], mask)
+    ee = split.ee[rows] if horizon > 1 and prediction.dim() == 2 else None
+    return per_sample_loss(predicted_window(prediction, ee, horizon, eef), split.actions[index], mask)
 
 
 def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,
@@ -238,7 +282,7 @@ def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split:
     total = 0.0
     for start in range(0, len(split), cfg.batch_size):
         rows = order[start:start + cfg.batch_size]
-        loss = batch_loss(model, split, rows, cfg.horizon, eef).mean()
+        loss = batch_loss(model, split, rows, cfg.window, eef).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -279,6 +323,9 @@ def _load_eef(cfg: TrainConfig, env_config: dict) -> tuple[ControllerNet | None,
         raise PihError(f"--eef {cfg.eef} does not exist; train the rollout model first (`pih train --controller eef "
                        "--horizon 1 --out DIR`) and pass that DIR")
     policy = Policy.load(cfg.eef)
+    if policy.chunking.size > 1:
+        raise PihError(f"--eef {cfg.eef} has a chunked head (chunk {policy.chunking.size}); the rollout model "
+                       "predicts one action (train it without --chunk)")
     if policy.spec.keys != ("ee",):
         raise PihError(f"--eef {cfg.eef} is a {policy.spec.name} controller; the rollout model must read ee only "
                        "(train --controller eef)")
@@ -304,6 +351,11 @@ def _resolved_config(cfg: TrainConfig, spec: ControllerSpec) -> dict:
     d["finetune"] = cfg.finetune and spec.image
     if cfg.input_conditioning == "none":  # the paper's recipe: configs as before this option
         d.pop("input_conditioning")
+    if cfg.chunk == 1:  # the one-action head: configs as before chunking
+        for key in ("chunk", "chunk_exec", "chunk_decay"):
+            d.pop(key)
+    elif cfg.chunk_exec != "ensemble":
+        d["chunk_decay"] = None
     return d
 
 
@@ -318,13 +370,23 @@ def _run_header(cfg: TrainConfig, spec: ControllerSpec, fingerprint: str, weight
                          **({"input_conditioning": cfg.input_conditioning} if cfg.input_conditioning != "none" else {})},
         "encoder": None if weights is None else {"weights": weights.spec, "weights_id": weights.weights_id,
                                                  "finetune": cfg.finetune},
-        "loss": {"horizon": cfg.horizon, "unit": LOSS_UNIT,
-                 "equation": "paper eq. 2 (K=1: eq. 1), windows masked at episode ends"},
+        "loss": _loss_record(cfg),
         "dataset": {"path": str(cfg.data), "fingerprint": fingerprint},
         "eef": eef_record,
+        **({"chunking": cfg.chunking.to_dict()} if cfg.chunk > 1 else {}),
         "env_config": env_config,
         "provenance": provenance(),
     }
+
+
+def _loss_record(cfg: TrainConfig) -> dict:
+    """config.json's ``loss``: the horizon K, the unit and the equation (and the chunk H of a chunked head)."""
+    if cfg.chunk == 1:
+        return {"horizon": cfg.horizon, "unit": LOSS_UNIT,
+                "equation": "paper eq. 2 (K=1: eq. 1), windows masked at episode ends"}
+    return {"horizon": cfg.horizon, "chunk": cfg.chunk, "unit": LOSS_UNIT,
+            "equation": "chunk: mean over the H-step window of ||a^_{t+k} - a_{t+k}||^2 (all H from o_t, no EEf), "
+                        "masked at episode ends"}
 
 
 def _comparable(header: dict) -> dict:
@@ -453,7 +515,7 @@ def _device(cfg: TrainConfig, spec: ControllerSpec) -> torch.device:
 
 def _build_model(cfg: TrainConfig, spec: ControllerSpec, encoder: ImageEncoder | None,
                  data: TrainingData) -> torch.nn.Module:
-    net = build_net(spec, cfg.seed, cfg.hidden, cfg.input_conditioning)
+    net = build_net(spec, cfg.seed, cfg.hidden, cfg.input_conditioning, cfg.chunk)
     net.fit_normalizers(data.stats)
     if cfg.finetune and spec.image:
         return PolicyModule(spec, encoder, net)
@@ -486,8 +548,8 @@ def _epoch(run: _Run, loop: LoopState, best: dict[str, torch.Tensor]) -> dict[st
         group["lr"] = learning_rate(run.cfg, loop.epoch + 1)
     train_loss = train_epoch(run.model, run.optimizer, run.data.splits["train"], run.cfg, run.eef, run.generator)
     valid = run.data.splits["valid"]
-    valid_loss = evaluate(run.model, valid, run.cfg.horizon, run.eef)
-    valid_1step = valid_loss if run.cfg.horizon == 1 else evaluate(run.model, valid, 1, None)
+    valid_loss = evaluate(run.model, valid, run.cfg.window, run.eef)
+    valid_1step = valid_loss if run.cfg.window == 1 else evaluate(run.model, valid, 1, None)
     score = valid_1step if run.cfg.select == "one_step" else valid_loss
     loop.epoch += 1
     loop.history.append({"epoch": loop.epoch, "lr": run.optimizer.param_groups[0]["lr"],
@@ -508,7 +570,7 @@ def _checkpoint_epoch(out: Path, run: _Run, loop: LoopState, best: dict[str, tor
 def _run_epochs(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], progress: bool) -> dict[str, torch.Tensor]:
     from tqdm import tqdm
 
-    bar = tqdm(total=run.cfg.epochs, initial=loop.epoch, desc=f"train {run.spec.name} K={run.cfg.horizon}",
+    bar = tqdm(total=run.cfg.epochs, initial=loop.epoch, desc=f"train {run.spec.name} {_label(run.cfg)}",
                unit="epoch", disable=not progress, leave=False)
     with bar:
         while not loop.done(run.cfg):
@@ -530,11 +592,11 @@ def _final_module(run: _Run, best: dict[str, torch.Tensor], encoder: ImageEncode
 
 
 def _test_losses(run: _Run, module: PolicyModule) -> dict[str, float]:
-    """Test-split loss of the best weights under the run's horizon and 1-step (mm^2), on the CPU."""
+    """Test-split loss of the best weights under the run's window (K or H) and 1-step (mm^2), on the CPU."""
     split = run.data.splits["test"].to(torch.device("cpu"))
     model = module if run.finetune else module.net
     eef = as_rollout_model(run.eef_net.cpu() if run.eef_net is not None else None)
-    return {"test_loss": evaluate(model, split, run.cfg.horizon, eef),
+    return {"test_loss": evaluate(model, split, run.cfg.window, eef),
             "test_loss_1step": evaluate(model, split, 1, None)}
 
 
@@ -569,11 +631,17 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
         "select": cfg.select, "valid_loss": loop.best_valid, **_test_losses(run, module),
         "samples": {k: len(v) for k, v in run.data.splits.items()},
         "train_seconds": sum(h["seconds"] for h in loop.history),
+        **({"chunking": cfg.chunking.to_dict()} if cfg.chunk > 1 else {}),
     }
-    plot_loss_curve(out, loop.history, loop.best_epoch, f"{run.spec.name}, K={cfg.horizon}")
+    plot_loss_curve(out, loop.history, loop.best_epoch, f"{run.spec.name}, {_label(cfg).replace(' ', ', ')}")
     write_json(out / SUMMARY_FILE, summary)
     (out / STATE_FILE).unlink(missing_ok=True)
     return summary
+
+
+def _label(cfg: TrainConfig) -> str:
+    """``K=2``, or ``K=1 H=4`` for a chunked head (progress bar, plot title)."""
+    return f"K={cfg.horizon}" + (f" H={cfg.chunk}" if cfg.chunk > 1 else "")
 
 
 def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None = None) -> Path:

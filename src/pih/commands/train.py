@@ -14,11 +14,11 @@ if TYPE_CHECKING:
     from pih.train import TrainConfig
 
 DEFAULTS = {"horizon": 1, "seed": 0, "encoder_weights": "sim", "epochs": 100, "batch_size": 256, "lr": 1e-3,
-            "patience": 15, "select": "horizon"}
+            "patience": 15, "select": "horizon", "chunk": 1, "chunk_exec": "ensemble", "chunk_decay": 0.1}
 """TrainConfig's defaults as quoted by ``--help`` (a test keeps them equal)."""
 
 _OPTIONAL = ("horizon", "seed", "encoder_weights", "eef", "epochs", "batch_size", "lr", "patience", "select",
-             "input_conditioning")
+             "input_conditioning", "chunk", "chunk_exec", "chunk_decay")
 """Flags passed to TrainConfig only when given."""
 
 
@@ -54,6 +54,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--input-conditioning", choices=("none", "clip"),
                    help="clip: clamp each normalised F/T and tip input to the training split's range, so an unseen "
                         "force saturates instead of extrapolating (default: none, the paper's recipe)")
+    p.add_argument("--chunk", type=int, metavar="H",
+                   help="action chunking (ACT-style): the head predicts the next H actions from one observation, "
+                        "trained on the demonstration's next H labels (masked past its end); refused with "
+                        "--horizon K > 1 (the chunk is its own window, no EEf) "
+                        f"(default: {DEFAULTS['chunk']}, the paper's one-action head)")
+    p.add_argument("--chunk-exec", choices=("ensemble", "receding"),
+                   help="how a chunk is executed: ensemble (ACT's temporal ensembling: the network runs every step "
+                        "and the step's action is the weighted mean of every still-valid prediction of it) or "
+                        "receding (execute one prediction's H actions, then predict again: the network runs every "
+                        f"H steps); needs --chunk > 1 (default: {DEFAULTS['chunk_exec']})")
+    p.add_argument("--chunk-decay", type=float, metavar="M",
+                   help="ACT's weight of temporal ensembling: w_i = exp(-M*i), i = 0 the oldest prediction "
+                        "(positive M favours the older ones); needs --chunk > 1 and --chunk-exec ensemble "
+                        f"(default: {DEFAULTS['chunk_decay']})")
     p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")
@@ -103,7 +117,9 @@ def run(args: argparse.Namespace) -> int:
     _set_threads(args)
     out = train(cfg, progress=not args.quiet, feature_threads=_feature_threads(args))
     s = read_json(out / SUMMARY_FILE, what="run summary")
-    print(f"trained {s['controller']} K={s['horizon']}: best epoch {s['best_epoch']}/{s['epochs_run']}, "
+    chunk = s.get("chunking")
+    label = f"K={s['horizon']}" + (f" H={chunk['size']} ({chunk['execution']})" if chunk else "")
+    print(f"trained {s['controller']} {label}: best epoch {s['best_epoch']}/{s['epochs_run']}, "
           f"valid {s['valid_loss']:.4g} {s['loss_unit']}, test {s['test_loss']:.4g} {s['loss_unit']} "
           f"(1-step {s['test_loss_1step']:.4g}), {s['train_seconds']:.1f} s -> {out}")
     return 0

@@ -19,6 +19,11 @@ concatenated (robomimic's ObservationEncoder); the head is 2 fully connected lay
 | ``resnet+ee+ft-feat``| f^I ++ MLP(ee ++ ft) -> 60         | 572   |
 | ``eef``              | ee (the paper's "EEf")             | 3     |
 
+With ``chunk`` H > 1 (``pih train --chunk H``, ACT-style) the head's last layer is H times as
+wide and the network returns the next H actions (B, H, 3) metres instead of one (B, 3); every
+action goes through the same action normaliser. H = 1 builds exactly today's network (same
+shapes, same initial weights from the same seed). Execution of a chunk: :mod:`pih.policies.chunking`.
+
 Units: ``ee`` in metres (peg tip, base frame), ``ft`` in N and N*m (sensor frame), actions in
 metres (base frame). Every network normalises internally with train-split statistics held as
 buffers (:class:`Normalizer`): raw units in, metres out.
@@ -76,15 +81,21 @@ def mlp(widths: list[int], final_relu: bool = False) -> nn.Sequential:
 
 
 class ControllerNet(nn.Module):
-    """Everything after the image encoder: ``(f^I, ft, ee)`` in raw units -> action (B, 3) metres.
+    """Everything after the image encoder: ``(f^I, ft, ee)`` in raw units -> action (B, 3) metres,
+    or the chunk of the next ``chunk`` actions (B, H, 3) metres when ``chunk`` > 1.
 
     ``feat`` (B, 512) is the encoder's output, ``ft`` (B, 6) N and N*m, ``ee`` (B, 3) metres;
     inputs the spec does not use may be None. Normalisation buffers are set by :meth:`fit_normalizers`.
     """
 
-    def __init__(self, spec: ControllerSpec, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none") -> None:
+    def __init__(self, spec: ControllerSpec, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none",
+                 chunk: int = 1) -> None:
         super().__init__()
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, not {chunk}")
         self.spec = spec
+        self.chunk = chunk
+        """Actions per prediction (H); 1: one action (B, 3), the paper's head."""
         self.input_conditioning = check_conditioning(input_conditioning)
         self.norms = nn.ModuleDict({k: Normalizer(LOW_DIM_KEYS[k]) for k in spec.raw + spec.features})
         self.clips = (nn.ModuleDict({k: RangeClip(LOW_DIM_KEYS[k]) for k in spec.raw + spec.features})
@@ -96,7 +107,7 @@ class ControllerNet(nn.Module):
         self.norms["action"] = Normalizer(ACTION_DIM)
         width_in = sum(LOW_DIM_KEYS[k] for k in spec.features)
         self.feature_mlp = mlp([width_in, FEATURE_WIDTH, FEATURE_WIDTH], final_relu=True) if spec.features else None
-        self.head = mlp([spec.head_input_width, hidden, ACTION_DIM])
+        self.head = mlp([spec.head_input_width, hidden, ACTION_DIM * chunk])
 
     def fit_normalizers(self, data: dict[str, torch.Tensor]) -> None:
         """Set the buffers from train-split tensors: ``image`` (N, 512) features, ``ft``, ``ee``,
@@ -115,6 +126,8 @@ class ControllerNet(nn.Module):
             low = torch.cat([inputs[k] for k in self.spec.features], dim=-1)
             parts.append(self.feature_mlp(low))
         out = self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
+        if self.chunk > 1:  # (B, H * 3) -> (B, H, 3): a_t .. a_{t+H-1}
+            out = out.reshape(*out.shape[:-1], self.chunk, ACTION_DIM)
         return self.norms["action"].inverse(out)
 
     def normalize_inputs(self, inputs: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
@@ -129,7 +142,8 @@ class ControllerNet(nn.Module):
 
 class PolicyModule(nn.Module):
     """The whole controller from raw observations: uint8 image (B, 60, 60, 3), ft (B, 6) float32
-    (N, N*m), ee (B, 3) float32 (m) -> action (B, 3) metres, base frame.
+    (N, N*m), ee (B, 3) float32 (m) -> action (B, 3) metres, base frame (a chunked head: the
+    chunk (B, H, 3)).
 
     The signature is the same for every controller (what ONNX export sees); inputs the controller
     does not use are ignored (``encoder`` is None when it does not see the image).
@@ -148,9 +162,10 @@ class PolicyModule(nn.Module):
         return self.net(feat, ft, ee)
 
 
-def build_net(spec: ControllerSpec, seed: int, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none") -> ControllerNet:
+def build_net(spec: ControllerSpec, seed: int, hidden: int = HEAD_HIDDEN, input_conditioning: str = "none",
+              chunk: int = 1) -> ControllerNet:
     """A :class:`ControllerNet` whose initial weights are drawn from torch seed ``seed``
     (the caller's global RNG state is left untouched)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return ControllerNet(spec, hidden, input_conditioning)
+        return ControllerNet(spec, hidden, input_conditioning, chunk)

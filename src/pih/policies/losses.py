@@ -11,6 +11,10 @@ made-up targets); the batch loss is the mean of the per-sample losses. Gradients
 controller's prediction through the EEf; the EEf's own weights get none (they are frozen by
 :func:`freeze`, the rollout itself runs with autograd on).
 
+A chunked head (``pih train --chunk H``, :mod:`pih.policies.chunking`) predicts the whole
+window ``a^_t .. a^_{t+H-1}`` (B, H, 3) from o_t itself; its loss is the same per-sample mean over
+the valid steps of ``||a^_{t+k} - a_{t+k}||^2`` (:func:`predicted_window` picks the window, no EEf).
+
 Errors are measured in millimetres (``LOSS_SCALE`` = 1000 per metre), so the loss is in mm^2:
 a plain rescaling of eq. 2 that keeps sub-millimetre actions at a well-conditioned size.
 """
@@ -53,6 +57,21 @@ def rollout(first: torch.Tensor, ee: torch.Tensor, horizon: int, eef: RolloutMod
         position = position + actions[-1]
         actions.append(eef(position))
     return torch.stack(actions, dim=1)
+
+
+def predicted_window(prediction: torch.Tensor, ee: torch.Tensor | None, steps: int,
+                     eef: RolloutModel | None) -> torch.Tensor:
+    """The predicted actions (B, ``steps``, 3) metres that the loss compares with a_t .. a_{t+steps-1}.
+
+    ``prediction`` is a controller's output: one action (B, 3), rolled out ``steps - 1`` EEf steps
+    from the measured ``ee`` (B, 3) m (:func:`rollout`, eq. 2); or a chunk (B, H, 3) of a chunked
+    head, its own window: its first ``steps`` actions (``steps`` <= H; 1 gives the 1-step loss).
+    """
+    if prediction.dim() == 3:
+        if steps > prediction.shape[1]:
+            raise ValueError(f"a chunk of {prediction.shape[1]} actions has no {steps}-step window")
+        return prediction[:, :steps]
+    return rollout(prediction, ee, steps, eef)
 
 
 def per_sample_loss(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -6,6 +6,8 @@
 ``torch.nn.Module`` from raw observations to actions with normalisation included:
 uint8 image (B, 60, 60, 3), ft (B, 6) float32 (N, N*m), ee (B, 3) float32 (m, base frame)
 -> action (B, 3) float32, metres, base frame (the set-point change the env clips to ``max_step``).
+A chunked head (config.json ``chunking``, ``pih train --chunk H``) gives the chunk of the next H
+actions (B, H, 3) instead; :mod:`pih.policies.chunking` executes it (``Policy.chunking`` says how).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 
 from pih.errors import PihError
 from pih.io import read_json
+from pih.policies.chunking import ChunkSpec
 from pih.policies.controllers import ControllerNet, ControllerSpec, LOW_DIM_KEYS, PolicyModule
 from pih.policies.conditioning import check_conditioning
 from pih.policies.encoders import ImageEncoder
@@ -30,10 +33,10 @@ MODEL_FILE = "model.safetensors"
 
 
 def build_module(spec: ControllerSpec, hidden: int, net: ControllerNet | None = None,
-                 input_conditioning: str = "none") -> PolicyModule:
+                 input_conditioning: str = "none", chunk: int = 1) -> PolicyModule:
     """An untrained :class:`PolicyModule` for ``spec`` (or around ``net``), in eval mode."""
     encoder = ImageEncoder() if spec.image else None
-    net = net if net is not None else ControllerNet(spec, hidden, input_conditioning)
+    net = net if net is not None else ControllerNet(spec, hidden, input_conditioning, chunk)
     return PolicyModule(spec, encoder, net).eval()
 
 
@@ -52,6 +55,11 @@ class Policy:
         """The environment the training data came from (compare before evaluating)."""
         return self.config["env_config"]
 
+    @property
+    def chunking(self) -> ChunkSpec:
+        """The head's chunk and how to execute it (config.json ``chunking``; absent: a chunk of 1)."""
+        return ChunkSpec.from_dict(self.config.get("chunking"))
+
     @classmethod
     def load(cls, run_dir: str | Path) -> "Policy":
         """Load a finished run folder; :class:`PihError` if it is missing, incomplete or malformed."""
@@ -60,8 +68,8 @@ class Policy:
             raise PihError(f"checkpoint folder {run_dir} does not exist; pass a run folder written by "
                            "`pih train --out DIR` (or `pih reproduce`, under OUT/runs/)")
         config = read_json(run_dir / CONFIG_FILE, what="checkpoint config")
-        spec, hidden, conditioning = _parse_config(config, run_dir)
-        module = build_module(spec, hidden, input_conditioning=conditioning)
+        spec, hidden, conditioning, chunking = _parse_config(config, run_dir)
+        module = build_module(spec, hidden, input_conditioning=conditioning, chunk=chunking.size)
         _load_into(module, run_dir, config.get("encoder") or {})
         # The camera image arrives channels-last (B, H, W, 3); keeping the weights in the same
         # memory format spares oneDNN a reorder per convolution per call (~1.8x at batch 1,
@@ -70,13 +78,15 @@ class Policy:
         return cls(module.eval(), spec, config, run_dir)
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        """Action (3,) float32, metres, for one observation dict (``image``, ``ft``, ``ee``)."""
+        """Action (3,) float32, metres, for one observation dict (``image``, ``ft``, ``ee``);
+        a chunked head's chunk (H, 3)."""
         batch = {k: np.asarray(v)[None] for k, v in obs.items()}
         return self.select_actions(batch)[0]
 
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
-        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required."""
+        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required.
+        A chunked head gives its chunks (B, H, 3) (executed by :mod:`pih.policies.chunking`)."""
         image, ft, ee = _to_tensors(obs, self.spec, self._image_shape())
         with torch.inference_mode():
             return self.module(image, ft, ee).numpy().astype(np.float32, copy=False)
@@ -104,7 +114,7 @@ class Policy:
         return (size, size, 3)
 
 
-def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int, str]:
+def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int, str, ChunkSpec]:
     try:
         if config.get("format") != RUN_FORMAT:
             raise ValueError(f"format is {config.get('format')!r}, not {RUN_FORMAT!r}")
@@ -113,12 +123,13 @@ def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int, s
         spec = ControllerSpec.from_dict(config["controller"])
         hidden = int(config["architecture"]["hidden"])
         conditioning = check_conditioning(str(config["architecture"].get("input_conditioning", "none")))
+        chunking = ChunkSpec.from_dict(config.get("chunking"))  # absent before chunking: a chunk of 1
         if not isinstance(config["env_config"], dict):
             raise ValueError("env_config is not an object")
     except (AttributeError, KeyError, TypeError, ValueError) as exc:
         raise PihError(f"{run_dir / CONFIG_FILE} is not a valid pih checkpoint config "
                        f"({type(exc).__name__}: {exc})") from exc
-    return spec, hidden, conditioning
+    return spec, hidden, conditioning, chunking
 
 
 def _read_weights(path: Path) -> dict[str, torch.Tensor]:
