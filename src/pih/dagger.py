@@ -71,6 +71,11 @@ class DaggerConfig:
     """Envs stepped in lockstep per rollout chunk (one batched network forward per step); the
     chunks are fixed by it, never by the worker count."""
     expert: ForceAwareConfig = field(default_factory=ForceAwareConfig)
+    max_steps: int | None = None
+    """Rollout step limit (None: the env's 150 steps)."""
+    round0: Path | None = None
+    """A finished ``pih train`` run on the demonstrations with round 0's settings, used as round 0
+    instead of training it again (a study reuses its baseline network); None: train it."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
@@ -91,7 +96,7 @@ class DaggerConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"rounds": self.rounds, "episodes": self.episodes, "beta": self.beta, "beta_decay": self.beta_decay,
-                "hole": self.hole, "seed": self.seed, "batch": self.batch, "expert": dataclasses.asdict(self.expert)}
+                "hole": self.hole, "seed": self.seed, "batch": self.batch, "max_steps": self.max_steps, "expert": dataclasses.asdict(self.expert)}
 
 
 def rollout_seed(seed: int, round_: int, index: int) -> np.random.SeedSequence:
@@ -186,7 +191,7 @@ def _init_worker(run_dir: Path) -> None:
 
 
 def _worker_chunk(indices: list[int], round_: int, cfg: DaggerConfig) -> list[tuple[int, Episode]]:
-    return rollout_chunk(_WORKER["policy"], _WORKER["env"], indices, round_, cfg)
+    return rollout_chunk(_WORKER["policy"], _WORKER["env"], indices, round_, cfg, cfg.max_steps)
 
 
 def rollouts(run_dir: Path, round_: int, cfg: DaggerConfig, workers: int,
@@ -201,7 +206,7 @@ def rollouts(run_dir: Path, round_: int, cfg: DaggerConfig, workers: int,
         policy, env_config = source.load(), source.env_config()
         out: list[tuple[int, Episode]] = []
         for p in parts:
-            out += rollout_chunk(policy, env_config, p, round_, cfg)
+            out += rollout_chunk(policy, env_config, p, round_, cfg, cfg.max_steps)
             tick(len(p))
         return out
     ctx = mp.get_context("spawn")
@@ -254,7 +259,8 @@ def read_rollouts(aggregate: Path, demos_path: Path) -> list[Episode]:
 # ------------------------------------------------------------------------------------ the loop
 def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
                train_fn: Callable[..., Path] | None = None) -> dict[str, Any]:
-    """Run the DAgger loop of ``cfg`` (see the module docstring); returns ``dagger.json``'s content."""
+    """Run the DAgger loop of ``cfg`` (see the module docstring); returns ``dagger.json``'s content.
+    ``train_fn(config, progress)`` trains one round (default :func:`pih.train.train`)."""
     from tqdm import tqdm
 
     from pih.data.demos import open_demos
@@ -267,10 +273,12 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"format": "pih-dagger", "format_version": 1, "settings": cfg.to_dict(),
                               "demos": str(demos_path), "rounds": []}
-    data, added = demos_path, []
+    data, added, previous = demos_path, [], out
     for r in range(cfg.rounds + 1):
-        run_dir = out / f"round_{r}"
+        run_dir = cfg.round0 if r == 0 and cfg.round0 is not None else out / f"round_{r}"
         done = (run_dir / SUMMARY_FILE).is_file()
+        if r == 0 and cfg.round0 is not None and not done:
+            raise PihError(f"DAgger's round 0 {run_dir} is not a finished training run")
         if r > 0 and done and (out / f"data_{r}.hdf5").is_file():  # a finished round, kept as it is
             data = out / f"data_{r}.hdf5"
             new = read_rollouts(data, demos_path)[len(added):]
@@ -280,18 +288,22 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
             done = False
             start = time.perf_counter()
             with tqdm(total=cfg.episodes, desc=f"dagger round {r} rollouts", disable=not progress, unit="ep") as bar:
-                new = rollouts(out / f"round_{r - 1}", r, cfg, workers, bar.update)
+                new = rollouts(previous, r, cfg, workers, bar.update)
             added += [ep for _, ep in new]
             data = out / f"data_{r}.hdf5"
-            info = {**cfg.to_dict(), "round": r, "policy": str(out / f"round_{r - 1}"),
+            info = {**cfg.to_dict(), "round": r, "policy": str(previous),
                     "rollouts": len(added), "demos": str(demos_path)}
             write_aggregate(data, demos_path, added, info)
             outcomes = _counts([ep.outcome for _, ep in new])
             seconds = time.perf_counter() - start
         else:
             outcomes, seconds = {}, 0.0
-        tc = dataclasses.replace(cfg.train, data=data, out=run_dir, resume=done, force=not done)
-        train_fn(tc, progress=progress)
+        if not (r == 0 and cfg.round0 is not None):
+            tc = dataclasses.replace(cfg.train, data=data, out=run_dir, resume=done, force=not done)
+            if r > 0 and not done:
+                _extend_features(tc, demos_path, progress)
+            train_fn(tc, progress=progress)
+        previous = run_dir
         summary = read_json(run_dir / SUMMARY_FILE, what="run summary")
         record["rounds"].append({
             "round": r, "beta": cfg.beta_of(r) if r else 1.0, "rollout_outcomes": outcomes,
@@ -301,6 +313,19 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
         })
         write_json(out / DAGGER_FILE, record)
     return record
+
+
+def _extend_features(tc: Any, demos_path: Path, progress: bool) -> None:
+    """Cache the aggregate's frozen-encoder features from the demos' plus its rollouts' alone
+    (:func:`pih.data.features.extended_image_features`), so training does not encode the demos again."""
+    from pih.data.features import extended_image_features
+    from pih.policies.registry import get_controller
+
+    if tc.finetune or not get_controller(tc.controller).image:
+        return
+    from pih.policies.encoders import resolve_encoder_weights
+
+    extended_image_features(demos_path, tc.data, resolve_encoder_weights(tc.encoder_weights, progress), progress=progress)
 
 
 def _counts(outcomes: Sequence[str]) -> dict[str, int]:

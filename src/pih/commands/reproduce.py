@@ -28,6 +28,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--imagenet-weights", type=Path, default=None, metavar="FILE",
                    help="torchvision's ImageNet ResNet18 weights (resnet18-f37072fd.pth): adds ImageNet-encoder "
                         "confounder rows to a preset that has confounder rows (thorough)")
+    p.add_argument("--remedies", default=None, metavar="LIST",
+                   help="remedy rows beyond the paper for the goal-independent controllers (x.1, x.4, x.7) at K = 1: "
+                        "comma-separated names from dagger, dart, clip, shift, chunk, force-dart, dagger+dart, or all "
+                        "(pih.study.remedies); each is paired with the study's own network on the same starts")
     p.add_argument("--force", action="store_true", help="recompute everything, ignoring the cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -39,10 +43,12 @@ def run(args: argparse.Namespace) -> int:
     from pih.errors import PihError
     from pih.study.pipeline import Options, reproduce
     from pih.study.presets import resolve
+    from pih.study.remedies import parse_remedies
 
     if args.workers is not None and args.workers < 1:
         raise PihError(f"--workers must be >= 1, got {args.workers}")
-    settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes, imagenet_weights=args.imagenet_weights)
+    settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes, imagenet_weights=args.imagenet_weights,
+                       remedies=parse_remedies(args.remedies))
     selection = None if args.networks is None else tuple(s.strip() for s in args.networks.split(",") if s.strip())
     options = Options(root=args.out, executor=args.executor, address=args.ray_address, workers=args.workers or 0,
                       selection=selection, force=args.force, progress=not args.no_progress,

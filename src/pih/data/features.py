@@ -93,6 +93,29 @@ def image_features(path: Path, weights: EncoderWeights, encoder: ImageEncoder | 
     return _cached_features(target, compute, lambda: _cache_info(path, fingerprint, weights), threads)
 
 
+def extended_image_features(base: Path, path: Path, weights: EncoderWeights, encoder: ImageEncoder | None = None,
+                            progress: bool = True, threads: int | None = None) -> dict[str, torch.Tensor]:
+    """Features of ``path``, a file that holds every demo of ``base`` unchanged plus new ones (a
+    DAgger aggregate, :mod:`pih.dagger`): ``base``'s cached features for its demos, and only the
+    new demos computed; cached under ``path``'s own fingerprint (metadata ``extends``: ``base``'s).
+    A round then encodes its rollouts, not the whole file again."""
+    path, base = Path(path), Path(base)
+    fingerprint = dataset_fingerprint(path)
+    target = feature_cache_path(fingerprint, weights)
+
+    def compute() -> dict[str, torch.Tensor]:
+        known = image_features(base, weights, encoder, progress=progress, threads=threads)
+        with open_demos(path) as demos:
+            new = [n for n in _masked_demos(demos) if n not in known]
+        added = compute_image_features(path, encoder or weights.build(), progress, names=new) if new else {}
+        return {**known, **added}
+
+    def info() -> dict:
+        return _cache_info(path, fingerprint, weights) | {"extends": dataset_fingerprint(base)}
+
+    return _cached_features(target, compute, info, threads)
+
+
 def augmented_feature_cache_path(fingerprint: str, weights: EncoderWeights, pad: int, copy: int) -> Path:
     """Where copy ``copy`` (0-based) of the train split's features, shifted by up to ``pad``
     pixels, is cached: the clean entry's name with ``-shift<pad>-copy<copy>``."""

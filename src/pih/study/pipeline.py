@@ -219,8 +219,12 @@ def study_answers(evals: report.Evals, settings: StudySettings) -> list:
     from pih.study.presets import CONFOUNDER_CONTROLLERS
     from pih.study.questions import answers, confounder_questions, paper_questions
 
-    variants = sorted({n.split("@", 1)[1] for n in evals.by_network if "@" in n})
+    from pih.study.questions import remedy_questions
+    from pih.study.remedies import REMEDY_HORIZONS
+
+    variants = sorted({n.split("@", 1)[1] for n in evals.by_network if "@" in n and "@remedy-" not in n})
     qs = paper_questions() + (confounder_questions(variants, CONFOUNDER_CONTROLLERS) if variants else [])
+    qs += remedy_questions(settings.remedies, CONFOUNDER_CONTROLLERS, REMEDY_HORIZONS)
     return answers(evals.outcomes, qs)
 
 
@@ -311,9 +315,13 @@ def _write_figures(root: Path, graph: Graph, rows: Sequence[report.Row], traject
         report.figure_ft_range(evals, data if data.is_file() else None, figures / "ft_range.png")
     if any(r.paper is not None for r in rows):
         report.figure_success(rows, figures / "success_by_controller.png")
+    from pih.study.remedy_report import figure_remedies, is_remedy_row
+
+    if any(is_remedy_row(r) for r in rows):
+        figure_remedies(rows, figures / "remedies.png")
     if trajectories:
         report.figure_trajectories(trajectories, figures / "trajectories.png")
     runs = {t.meta["network_id"]: (t.meta["controller"], int(t.meta["horizon"]), root / t.output)
-            for t in graph.tasks.values() if t.kind == "train" and t.meta.get("seed") == 0}
+            for t in graph.tasks.values() if t.kind == "train" and t.meta.get("seed") == 0 and not t.meta.get("variant")}
     if runs:
         report.figure_loss_curves(runs, figures / "loss_curves.png")

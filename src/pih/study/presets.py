@@ -67,7 +67,11 @@ class StudySettings:
     """SHA-256 of the ImageNet ResNet18 weights file given to ``pih reproduce --imagenet-weights``
     (None: none given); with confounders on it adds ``imagenet`` rows (the paper's encoder)."""
 
+    remedies: tuple[str, ...] = ()
+    """Remedy rows beyond the paper (:mod:`pih.study.remedies`, ``pih reproduce --remedies``)."""
+
     def __post_init__(self) -> None:
+        object.__setattr__(self, "remedies", tuple(self.remedies))
         checks = [
             (self.demos >= 5, "demos must be >= 5 (the 60/20/20 split needs a demo in each part)"),
             (self.epochs >= 1 and self.eef_epochs >= 1, "epochs must be >= 1"),
@@ -92,6 +96,7 @@ class StudySettings:
         d = dataclasses.asdict(self)
         d["trajectory_offset"] = list(self.trajectory_offset)
         d["confounder_encoders"] = list(self.confounder_encoders)
+        d["remedies"] = list(self.remedies)
         return d
 
 
@@ -125,13 +130,15 @@ PRESETS: dict[str, StudySettings] = {
 
 
 def resolve(preset: str, seeds: int | None = None, episodes: int | None = None,
-            imagenet_weights: Path | None = None) -> StudySettings:
+            imagenet_weights: Path | None = None, remedies: tuple[str, ...] = ()) -> StudySettings:
     """The preset called ``preset`` with the given overrides; :class:`PihError` for an unknown
     name, or for an ``imagenet_weights`` file that is missing, is not a ResNet18 state dict, or is
     given to a preset without confounder rows."""
     if preset not in PRESETS:
         raise PihError(f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
     changes: dict = {k: v for k, v in {"seeds": seeds, "episodes": episodes}.items() if v is not None}
+    if remedies:
+        changes["remedies"] = tuple(remedies)
     if imagenet_weights is not None:
         if not PRESETS[preset].confounders:
             raise PihError(f"--imagenet-weights adds confounder rows, which preset {preset!r} has none of; "

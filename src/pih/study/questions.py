@@ -182,3 +182,20 @@ def confounder_questions(variants: Sequence[str], controllers: Sequence[str]) ->
                                "the study's choice (sim encoder / K-step selection) changes full insertion",
                                tuple((Side(_sub(i, k)), Side(_in(variant, _sub(i, k)))) for k in ks), scope="confounder"))
     return qs
+
+
+# ---------------------------------------------------------------------------------------- remedies
+def remedy_questions(remedies: Sequence[str], controllers: Sequence[str], horizons: Sequence[int] = (1,)) -> list[Question]:
+    """Each remedy against the paper's recipe on the same network ID (paired over training seed
+    and initial condition, hole random): per controller, and pooled over ``controllers``
+    (x.1, x.4, x.7) and ``horizons``; the claim is that the remedy raises full insertion."""
+    subs = [CONTROLLER_ORDER.index(c) + 1 for c in controllers]
+    qs: list[Question] = []
+    for remedy in remedies:
+        variant = f"remedy-{remedy}"
+        pairs = tuple((Side(f"{_sub(i, k)}@{variant}"), Side(_sub(i, k))) for k in horizons for i in subs)
+        qs.append(Question(f"remedy {remedy}", f"{remedy} vs the paper's recipe, x.{', x.'.join(map(str, subs))}",
+                           f"{remedy} raises full insertion", pairs, scope="remedy"))
+        qs += [Question(f"remedy {remedy}", f"{a.network_id} vs {b.network_id}", f"{remedy} helps {b.network_id}",
+                        ((a, b),), scope="remedy per controller") for a, b in pairs]
+    return qs

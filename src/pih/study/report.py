@@ -57,6 +57,12 @@ class Pooled:
     """Episodes the protective stop ended."""
     modes: Mapping[str, int] = field(default_factory=dict)
     """Failure classes read from the traces (:mod:`pih.study.failures`)."""
+    peak_force_mean: float | None = None
+    """Mean over episodes of each episode's peak contact force (N, the stop's 10 ms window mean)."""
+    peak_force_max: float | None = None
+    """The largest peak contact force of any episode (N)."""
+    steps_to_insert: float | None = None
+    """Mean control steps of the full insertions."""
 
     @classmethod
     def of(cls, records: Sequence[Mapping[str, Any]]) -> "Pooled":
@@ -68,7 +74,11 @@ class Pooled:
         per_seed = tuple(100.0 * sum(e["outcome"] == "full" for e in r["episodes"]) / max(1, len(r["episodes"]))
                          for r in records)
         modes = count_modes(episodes) if any("trace" in e for e in episodes) else {}
-        return cls(counts, len(episodes), per_seed, paper, stops, modes)
+        forces = [float(e["peak_force"]) for e in episodes if e.get("peak_force") is not None]
+        steps = [int(e["steps"]) for e in episodes if e["outcome"] == "full" and "steps" in e]
+        return cls(counts, len(episodes), per_seed, paper, stops, modes,
+                   float(np.mean(forces)) if forces else None, float(np.max(forces)) if forces else None,
+                   float(np.mean(steps)) if steps else None)
 
     def paper_percent(self, grade: str) -> float:
         return 100.0 * self.paper_counts.get(grade, 0) / self.n if self.n else 0.0
@@ -99,7 +109,8 @@ class Pooled:
                 "paper_grades": {"counts": dict(self.paper_counts),
                                  "percent": {g: self.paper_percent(g) for g in PAPER_GRADES}},
                 "protective_stop": {"count": self.stops, "percent": self.stop_percent()},
-                "failure_modes": dict(self.modes)}
+                "failure_modes": dict(self.modes), "peak_force_mean_n": self.peak_force_mean,
+                "peak_force_max_n": self.peak_force_max, "steps_to_insert_mean": self.steps_to_insert}
 
 
 @dataclass(frozen=True)
@@ -163,6 +174,16 @@ VARIANT_LABELS = {"enc-random": "encoder: random init", "enc-ssl": "encoder: sel
                   "select-1step": "checkpoint by 1-step valid loss"}
 
 
+def variant_label(variant: str) -> str:
+    """What a row variant means, for the table (a remedy's description for ``remedy-<name>``)."""
+    if variant.startswith("remedy-"):
+        from pih.study.remedies import REMEDIES
+
+        name = variant.removeprefix("remedy-")
+        return f"remedy: {REMEDIES[name].description}" if name in REMEDIES else variant
+    return VARIANT_LABELS.get(variant, variant)
+
+
 def build_rows(evals: Evals, test_losses: Mapping[str, Sequence[float]] | None = None) -> list[Row]:
     """Rows for every network of Table 2 present in ``evals``, the confounder rows, then EEf and
     the expert reference; ``test_losses``: row ID -> each seed's 1-step test loss (mm^2)."""
@@ -186,9 +207,10 @@ def _rows(evals: Evals) -> list[Row]:
         paper = next(p for p in TABLE2 if p.network_id == base)
         records = evals.get(row_id, "random")
         if records:
-            rows.append(Row(row_id, f"{paper.description} [{VARIANT_LABELS.get(variant, variant)}]", paper.controller,
+            remedy = variant.startswith("remedy-")
+            rows.append(Row(row_id, f"{paper.description} [{variant_label(variant)}]", paper.controller,
                             paper.horizon, paper.goal_independent, "random", Pooled.of(records),
-                            note="confounder row, beyond the paper"))
+                            note="remedy row, beyond the paper" if remedy else "confounder row, beyond the paper"))
     if evals.get("eef", "fixed"):
         rows.append(Row("eef", "EEf (ee only; the multi-step loss's rollout model)", "eef", 1, False, "fixed",
                         Pooled.of(evals.get("eef", "fixed")), note=f"paper: {EEF_NOTE}"))
@@ -376,9 +398,12 @@ def answers_markdown(answers: Sequence[Answer]) -> list[str]:
 def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str, notes: Sequence[str],
                    answers: Sequence[Answer] = ()) -> str:
     """The table, the paired answers, the pooled comparisons and the notes as a markdown document."""
+    from pih.study.remedy_report import is_remedy_row, remedies_markdown
+
     lines = [f"# {title}", "", MD_HEADER]
-    lines += [_md_row(r) for r in rows]
-    lines += answers_markdown(answers)
+    lines += [_md_row(r) for r in rows if not is_remedy_row(r)]
+    lines += answers_markdown([a for a in answers if not a.question.scope.startswith("remedy")])
+    lines += remedies_markdown(rows, answers)
     if comps:
         lines += ["", "## The paper's questions, pooled rates (full insertion %, 95% Wilson CI)", "",
                   "| Question | Group | Networks | n | Ours | Paper (mean of rows) |", "|---|---|---|---|---|---|"]

@@ -82,10 +82,15 @@ class Network:
     """Frozen encoder weights of a confounder row (None: the study's ``encoder_weights``)."""
     select: str = "horizon"
     """Checkpoint selection (:data:`pih.train.SELECTIONS`)."""
+    remedy: str | None = None
+    """A remedy row's :class:`pih.study.remedies.Remedy` name (None: the paper's recipe)."""
 
     @property
     def variant(self) -> str:
-        """``''`` for the paper's networks, ``enc-<weights>`` or ``select-1step`` for confounder rows."""
+        """``''`` for the paper's networks, ``enc-<weights>`` or ``select-1step`` for confounder rows,
+        ``remedy-<name>`` for remedy rows."""
+        if self.remedy is not None:
+            return f"remedy-{self.remedy}"
         if self.encoder is not None:
             return f"enc-{self.encoder}"
         return "select-1step" if self.select == "one_step" else ""
@@ -178,6 +183,22 @@ def confounder_networks(settings: StudySettings, selection: Sequence[str] | None
     return out
 
 
+def remedy_networks(settings: StudySettings, selection: Sequence[str] | None = None) -> list[Network]:
+    """The remedy rows (:mod:`pih.study.remedies`): each remedy of ``settings.remedies`` for each
+    goal-independent controller of ``CONFOUNDER_CONTROLLERS`` at each horizon of
+    ``REMEDY_HORIZONS`` and every seed."""
+    from pih.study.remedies import REMEDY_HORIZONS
+
+    out = []
+    for seed in range(settings.seeds):
+        for k in REMEDY_HORIZONS:
+            for controller in CONFOUNDER_CONTROLLERS:
+                nid = network_id(controller, k)
+                if selection is None or nid in selection:
+                    out += [Network(nid, controller, k, seed, remedy=r) for r in settings.remedies]
+    return out
+
+
 def _train_params(s: StudySettings, net: Network) -> dict:
     image = net.controller != "eef"
     params = {"controller": net.controller, "horizon": net.horizon, "seed": net.seed,
@@ -186,6 +207,10 @@ def _train_params(s: StudySettings, net: Network) -> dict:
               "batch_size": s.batch_size, "lr": s.lr, "hidden": s.hidden}
     if net.select != "horizon":  # only then: the paper's networks keep their keys
         params["select"] = net.select
+    if net.remedy is not None:
+        from pih.study.remedies import get_remedy
+
+        params.update(get_remedy(net.remedy).train)
     return params
 
 
@@ -213,7 +238,8 @@ def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
     enc_deps = {s.encoder_weights: _encoder_tasks(g, s, s.encoder_weights)}
     nets = networks(s, selection)
     extra = confounder_networks(s, selection)
-    for seed in sorted({n.seed for n in nets + extra}):
+    remedied = remedy_networks(s, selection)
+    for seed in sorted({n.seed for n in nets + extra + remedied}):
         eef = Network("eef", "eef", 1, seed)
         _train_task(g, s, eef, ())
         _eval_task(g, s, eef, "fixed")
@@ -228,6 +254,8 @@ def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
         _eval_task(g, s, net, "random")
         if net.controller == "resnet" and net.seed == 0 and not net.variant:
             _eval_task(g, s, net, "trajectory")
+    for net in remedied:
+        _remedy_tasks(g, s, net, enc_deps[s.encoder_weights])
     if s.reference:
         g.add(Task("eval/expert/random", "eval", {**eval_params(s, "random", trace="all"), "policy": "expert"},
                    output="evals/expert.random.json",
@@ -255,16 +283,55 @@ def _encoder_tasks(g: Graph, s: StudySettings, encoder: str) -> tuple[str, ...]:
     return deps + (f"features{suffix}",)
 
 
+def _remedy_tasks(g: Graph, s: StudySettings, net: Network, study_encoder: tuple[str, ...]) -> None:
+    """A remedy row's data (its own collection and features when it changes the demonstrations),
+    its training (a ``train`` task, or a ``dagger`` task whose round 0 is the study's own network
+    when nothing else changes) and its randomised-hole evaluation."""
+    from pih.study.remedies import get_remedy
+
+    remedy = get_remedy(net.remedy or "")
+    deps = study_encoder
+    if remedy.data_name is not None:
+        data = f"collect-{remedy.data_name}"
+        if data not in g.tasks:
+            g.add(Task(data, "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed", **remedy.collect},
+                       output=f"data/demos-{remedy.data_name}.hdf5", exclusive=True))
+            pre = tuple(d for d in study_encoder if d.startswith(("pretrain", "weights-")))
+            g.add(Task(f"features@{remedy.data_name}", "features", {"encoder_weights": s.encoder_weights},
+                       (data, *pre), exclusive=True))
+        deps = (data, *(d for d in study_encoder if d.startswith(("pretrain", "weights-"))),
+                f"features@{remedy.data_name}")
+    eef = (f"train/{Network('eef', 'eef', 1, net.seed).run_name}",) if net.horizon > 1 else ()
+    if not remedy.dagger:
+        _train_task(g, s, net, deps + eef, data=deps[0])
+    else:
+        base = Network(net.network_id, net.controller, net.horizon, net.seed)
+        round0 = (f"train/{base.run_name}",) if not remedy.collect and not remedy.train and \
+            f"train/{base.run_name}" in g.tasks else ()
+        from pih.study.remedies import dagger_settings
+
+        g.add(Task(f"train/{net.run_name}", "dagger",
+                   {**_train_params(s, net), "dagger": dagger_settings(remedy, s.demos, s.max_steps)},
+                   deps + eef + round0, output=f"runs/{net.run_name}", meta=_meta(net)))
+    _eval_task(g, s, net, "random")
+
+
 def _meta(net: Network, **extra: Any) -> dict:
     return {"network_id": net.network_id, "row_id": net.row_id, "variant": net.variant,
             "controller": net.controller, "horizon": net.horizon, "seed": net.seed, "encoder": net.encoder,
             "select": net.select, "run": f"runs/{net.run_name}", **extra}
 
 
-def _train_task(g: Graph, s: StudySettings, net: Network, deps: tuple[str, ...]) -> None:
-    deps = ("collect",) + tuple(d for d in deps if d != "collect")
+def _train_task(g: Graph, s: StudySettings, net: Network, deps: tuple[str, ...], data: str = "collect") -> None:
+    deps = (data,) + tuple(d for d in deps if d != data)
     g.add(Task(f"train/{net.run_name}", "train", _train_params(s, net), deps, output=f"runs/{net.run_name}",
                meta=_meta(net)))
+
+
+def data_input(ctx: "Context") -> Path:
+    """The demonstration file a task reads: its first ``collect`` dependency's output."""
+    name = next(d for d in ctx.run.task.deps if d.startswith("collect"))
+    return ctx.input(name)
 
 
 def _eval_task(g: Graph, s: StudySettings, net: Network, protocol: str) -> None:
@@ -466,11 +533,16 @@ def resume_or_restart(ctx: Context, run: Callable[[bool], Any]) -> Any:
 def _collect(ctx: Context) -> dict:
     from pih.data.demos import collect
 
+    from pih.data.noise import NoiseInjection
+    from pih.force_expert import FORCE_AWARE, ForceAwareConfig
+
     p = ctx.params
     workers = max(1, min(ctx.cores, p["episodes"] // EPISODES_PER_COLLECT_WORKER))
+    noise = NoiseInjection.from_dict(p["noise"]) if p.get("noise") else None
+    expert = ForceAwareConfig() if p.get("expert") == FORCE_AWARE else None
     summary = resume_or_restart(ctx, lambda resume: collect(
         ctx.out, episodes=p["episodes"], seed=p["seed"], hole=p["hole"], workers=workers, resume=resume,
-        force=not resume, progress=False))
+        force=not resume, progress=False, noise=noise, expert_config=expert))
     return {"episodes": summary.episodes, "outcomes": summary.outcomes, "samples": summary.samples,
             "splits": summary.splits}
 
@@ -520,7 +592,7 @@ def _features(ctx: Context) -> dict:
     from pih.policies.encoders import resolve_encoder_weights
 
     weights = resolve_encoder_weights(_weights_spec(ctx, ctx.params["encoder_weights"]), progress=False)
-    data = ctx.input("collect")
+    data = data_input(ctx)
     fingerprint = feats.dataset_fingerprint(data)
     feats.image_features(data, weights, fingerprint=fingerprint, progress=False)
     return {"path": str(feats.feature_cache_path(fingerprint, weights)), "weights_id": weights.weights_id}
@@ -535,13 +607,47 @@ def _train(ctx: Context) -> dict:
     weights = _weights_spec(ctx, p.pop("encoder_weights") or "random")
 
     def run(resume: bool) -> Path:
-        cfg = TrainConfig(data=ctx.input("collect"), out=ctx.out, eef=eef, resume=resume, force=not resume,
+        cfg = TrainConfig(data=data_input(ctx), out=ctx.out, eef=eef, resume=resume, force=not resume,
                           encoder_weights=weights, encoder_store=ctx.run.root / ENCODER_DIR, **p)
         return train(cfg, progress=False)
 
     run_dir = resume_or_restart(ctx, run)
     summary = read_json(run_dir / "summary.json", "training summary")
     return {k: v for k, v in summary.items() if not k.endswith("seconds")}
+
+
+@kind("dagger")
+def _dagger(ctx: Context) -> dict:
+    """A remedy row trained by DAgger (:mod:`pih.dagger`); round 0 is the study's own network of
+    that ID and seed when the task depends on it, else trained here."""
+    from pih.dagger import DaggerConfig, run_dagger
+    from pih.train import TrainConfig
+
+    p = dict(ctx.params)
+    d = p.pop("dagger")
+    weights = _weights_spec(ctx, p.pop("encoder_weights") or "random")
+    eef = next((path for name, path in ctx.run.inputs.items() if name.startswith("train/eef")), None)
+    round0 = next((path for name, path in ctx.run.inputs.items()
+                   if name.startswith("train/") and not name.startswith("train/eef")), None)
+    if not ctx.resume and ctx.out.exists():
+        shutil.rmtree(ctx.out)
+    tc = TrainConfig(data=data_input(ctx), out=ctx.out / "round_0", eef=eef, encoder_weights=weights,
+                     encoder_store=ctx.run.root / ENCODER_DIR, **p)
+    cfg = DaggerConfig(train=tc, out=ctx.out, round0=round0, **d)
+    record = run_dagger(cfg, workers=1, progress=False)
+    summary = read_json(ctx.out / f"round_{cfg.rounds}" / "summary.json", "training summary")
+    return {**{k: v for k, v in summary.items() if not k.endswith("seconds")}, "dagger": record["rounds"]}
+
+
+def trained_run(path: Path) -> Path:
+    """The run folder a ``train`` or ``dagger`` task's output holds (DAgger's last round)."""
+    from pih.dagger import DAGGER_FILE
+
+    marker = Path(path) / DAGGER_FILE
+    if marker.is_file():
+        rounds = read_json(marker, "DAgger record")["rounds"]
+        return Path(rounds[-1]["run"])
+    return Path(path)
 
 
 @kind("eval")
@@ -555,7 +661,7 @@ def _eval(ctx: Context) -> dict:
         source: Any = ExpertSource()
     else:
         (dep,) = ctx.run.task.deps
-        source = CheckpointSource(ctx.input(dep))
+        source = CheckpointSource(trained_run(ctx.input(dep)))
     record = evaluate(source, settings, workers=1)
     write_json(ctx.out, record)
     return {"summary": record["summary"]}
