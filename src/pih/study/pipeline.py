@@ -172,6 +172,10 @@ def _record_for_results(record: Mapping[str, Any], root: Path) -> dict:
     return out
 
 
+TRAINED_KINDS = ("train", "dagger")
+"""Task kinds whose output is a trained network (a ``dagger`` task's is its last round)."""
+
+
 def collect_evals(root: Path, graph: Graph) -> tuple[report.Evals, dict[str, dict], dict[int, dict]]:
     """Evaluation records of the graph: pooled by network and protocol, by task name, and the
     trajectory episodes of ResNet by horizon."""
@@ -194,7 +198,7 @@ def test_losses(graph: Graph, markers: Mapping[str, dict]) -> dict[str, list[flo
     out: dict[str, list[float]] = {}
     for name, task in graph.tasks.items():
         result = (markers.get(name) or {}).get("result") or {}
-        if task.kind == "train" and "test_loss_1step" in result:
+        if task.kind in TRAINED_KINDS and "test_loss_1step" in result:
             out.setdefault(task.meta.get("row_id", task.meta["network_id"]), []).append(float(result["test_loss_1step"]))
     return out
 
@@ -270,7 +274,7 @@ def _provenance() -> dict:
 def _networks(root: Path, graph: Graph, markers: Mapping[str, dict], by_task: Mapping[str, dict]) -> list[dict]:
     out = []
     for name, task in graph.tasks.items():
-        if task.kind != "train":
+        if task.kind not in TRAINED_KINDS:
             continue
         evals = {t.meta["protocol"]: _record_for_results(by_task[n], root) for n, t in graph.tasks.items()
                  if n in by_task and t.deps == (name,)}
