@@ -18,7 +18,9 @@ Observation (dict):
   :mod:`pih.sim.sensors`. It is the mean wrench over the control period just run (the sensor's
   anti-aliasing filter: a stiff contact chatters at ~150 Hz while sliding, which a 20 Hz sample
   would alias), plus the configured bias and noise, saturated at the sensor range. After
-  ``reset`` it is the wrench at rest.
+  ``reset`` it is the wrench at rest. With ``ft_realism`` set, the period mean is replaced by a
+  real sensor's signal chain (low-pass, per-episode bias, drift, white noise;
+  :mod:`pih.sim.ft_realism`) before the bias, noise and saturation above.
 - ``ee`` (3,) float32: the peg tip (centre of the peg's bottom face) in the base frame, metres,
   as measured by the joint encoders.
 
@@ -28,7 +30,10 @@ given explicitly as ``(x, y)``. The peg tip starts uniformly in the 40 mm square
 centre, 20 mm above the rim (``options={"peg_offset": (dx, dy)}`` fixes it). The start relative to
 the hole and the hole position come from separate random streams of the reset seed, so one seed
 gives the same relative start under every hole option (the study's paired comparisons across
-protocols rely on it). The same seed gives the same episode, bit for bit.
+protocols rely on it). The same seed gives the same episode, bit for bit. The sensor realism and the domain randomisation
+(``domain_randomization``, :mod:`pih.sim.randomize`: scene look, light, distractors, camera mount
+and image effects, drawn per episode) draw from two further streams of the same reset seed, so
+turning either on changes neither the start nor the hole, nor (randomisation) the physics.
 
 ``info``: ``outcome`` so far, ``paper_outcome`` (the paper's grade of it, see
 :func:`pih.envs.outcomes.paper_grade`), ``protective_stop`` (whether the stop tripped), ``depth`` (m below the rim while the tip is within the hole's
@@ -55,6 +60,8 @@ from gymnasium import spaces
 
 from pih.envs.outcomes import EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal, paper_grade
 from pih.errors import PihError
+from pih.sim.ft_realism import FTRealism, FTSignalChain
+from pih.sim.randomize import SceneRandomizer, build_randomizable_model
 from pih.sim.render import Camera, outside_camera, wrist_camera
 from pih.sim.robot import GRAVITY, CartesianServo
 from pih.sim.scene import NAMES, SceneConfig, build_model
@@ -62,6 +69,13 @@ from pih.sim.sensors import RANGE as FT_RANGE
 from pih.sim.sensors import FTNoise, ForceTorqueSensor
 
 PHASES: tuple[str, ...] = ("approach", "align", "insert")
+
+LATER_FIELDS: dict[str, Any] = {"ft_realism": None, "domain_randomization": False, "conditions": "ideal"}
+"""Fields added after the first env config format, with their defaults: :meth:`EnvConfig.to_dict`
+writes them only when they differ, so a default config's JSON is what it always was (and a file
+without them reads as today's ideal testbed)."""
+_SENSOR_STREAM, _SCENE_STREAM = 1, 2
+"""Tags of the episode streams of the sensor chain and of the domain randomisation."""
 
 
 class SimulationError(RuntimeError):
@@ -96,6 +110,12 @@ class EnvConfig:
     """Render the wrist image; without it the observation has no ``image`` key (faster)."""
     video_size: int = 240
     """Side of the outside view returned by ``render()`` in ``rgb_array`` mode, pixels."""
+    ft_realism: FTRealism | None = None
+    """A real sensor's signal chain on the F/T reading (:mod:`pih.sim.ft_realism`); None: the ideal mean."""
+    domain_randomization: bool = False
+    """Draw the scene's look, light, distractors and camera effects per episode (:mod:`pih.sim.randomize`)."""
+    conditions: str = "ideal"
+    """Name of the condition set that produced this config (:mod:`pih.envs.conditions`); a label only."""
 
     def __post_init__(self) -> None:
         for name, kind in (("scene", SceneConfig), ("ft_noise", FTNoise), ("outcomes", OutcomeThresholds)):
@@ -117,6 +137,9 @@ class EnvConfig:
             (self.start_half_size >= 0 and self.hole_workspace_half >= 0, "start and workspace sizes must be >= 0"),
             (isinstance(self.video_size, numbers.Integral) and self.video_size >= 16, "video_size must be an integer >= 16"),
             (isinstance(self.observe_image, (bool, np.bool_)), "observe_image must be true or false"),
+            (isinstance(self.domain_randomization, (bool, np.bool_)), "domain_randomization must be true or false"),
+            (self.ft_realism is None or isinstance(self.ft_realism, FTRealism), "ft_realism must be an FTRealism or null"),
+            (isinstance(self.conditions, str) and bool(self.conditions), "conditions must be a non-empty name"),
             (self.hole_workspace_half + self.start_half_size + 0.01 <= self.scene.workspace_half_size,
              "hole workspace plus start square exceeds the robot's reach (scene.workspace_half_size)"),
             (self.start_half_size + self.scene.peg_radius + 0.005 <= self.scene.platform_half_size,
@@ -135,7 +158,12 @@ class EnvConfig:
         return int(round(self.control_period / self.scene.timestep))
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """JSON-ready dict; the :data:`LATER_FIELDS` only where they differ from their defaults."""
+        d = dataclasses.asdict(self)
+        for name, default in LATER_FIELDS.items():
+            if d[name] == default:
+                del d[name]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "EnvConfig":
@@ -155,6 +183,9 @@ class EnvConfig:
             "ft_noise": build(FTNoise, d.pop("ft_noise", {}), "ft_noise"),
             "outcomes": build(OutcomeThresholds, d.pop("outcomes", {}), "outcomes"),
         }
+        realism = d.pop("ft_realism", None)
+        if realism is not None:
+            parts["ft_realism"] = build(FTRealism, realism, "ft_realism")
         return build(cls, {**d, **parts}, "env")
 
 
@@ -178,10 +209,14 @@ class PegInHoleEnv(gym.Env):
         self.config = cfg
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": int(round(1 / cfg.control_period))}
-        self.model = build_model(cfg.scene)
+        self.model = build_randomizable_model(cfg.scene) if cfg.domain_randomization else build_model(cfg.scene)
         self.data = mujoco.MjData(self.model)
         self.robot = CartesianServo(self.model, cfg.scene)
         self.ft_sensor = ForceTorqueSensor(self.model, cfg.ft_noise)
+        self._ft_chain = None if cfg.ft_realism is None else FTSignalChain(cfg.ft_realism, cfg.scene.timestep)
+        self._randomizer = SceneRandomizer(self.model) if cfg.domain_randomization else None
+        self._sensed = np.zeros(6)
+        """The sensor chain's output behind the last ``ft`` observation (with ``ft_realism`` only)."""
         self._platform = self.model.body(NAMES.platform_body).id
         self._peg_weight = np.array([0.0, 0.0, cfg.scene.peg_mass * GRAVITY])
         self._wrist: Camera | None = None
@@ -229,7 +264,7 @@ class PegInHoleEnv(gym.Env):
         Bad options raise :class:`PihError`."""
         super().reset(seed=seed)
         options = dict(options or {})
-        start_rng, hole_rng = self._episode_streams()
+        start_rng, hole_rng, sensor_rng, scene_rng = self._episode_streams()
         hole_xy = self._draw_hole(options.pop("hole", "fixed"), hole_rng)
         offset = options.pop("peg_offset", None)
         if options:
@@ -244,9 +279,13 @@ class PegInHoleEnv(gym.Env):
         mujoco.mj_resetData(self.model, self.data)
         self.model.body_pos[self._platform] = [hole_xy[0], hole_xy[1], 0.0]
         self._hole = np.array([hole_xy[0], hole_xy[1], s.platform_height])
+        if self._randomizer is not None:
+            self._randomizer.draw(self.model, hole_xy, s.platform_half_size, scene_rng)
         self.robot.reset(self.data, tip)
         mujoco.mj_forward(self.model, self.data)
         self._wrench = self.ft_sensor.true_wrench(self.data)
+        if self._ft_chain is not None:
+            self._sensed = self._ft_chain.reset(self._wrench, sensor_rng)
         self._progress = EpisodeProgress()
         self._ready = True
         return self._observation(), self._info()
@@ -265,16 +304,21 @@ class PegInHoleEnv(gym.Env):
             raise PihError(f"reset option peg_offset {off.tolist()} puts the peg out of the robot's reach {reach.tolist()}")
         return off
 
-    def _episode_streams(self) -> tuple[np.random.Generator, np.random.Generator]:
-        """The episode's start stream (peg offset relative to the hole) and hole stream.
+    def _episode_streams(self) -> tuple[np.random.Generator | None, ...]:
+        """The episode's start stream (peg offset relative to the hole), hole stream, sensor-chain
+        stream and domain-randomisation stream.
 
-        Both are spawned from two words of ``np_random`` drawn at every reset whatever the
+        All are spawned from two words of ``np_random`` drawn at every reset whatever the
         options, so one reset seed gives the same relative start under ``fixed``, ``random`` and
-        an explicit hole, and the same hole whether or not ``peg_offset`` is given; the sensor
-        noise goes on drawing from ``np_random`` itself.
+        an explicit hole, and the same hole whether or not ``peg_offset`` is given; the last two
+        are seeded by both words and a tag, so they draw nothing from ``np_random`` and change
+        no other stream (each is None when its feature is off). :class:`FTNoise`'s noise goes on
+        drawing from ``np_random`` itself.
         """
-        words = self.np_random.integers(0, 2**63, size=2, dtype=np.int64)
-        return np.random.default_rng(int(words[0])), np.random.default_rng(int(words[1]))
+        words = [int(w) for w in self.np_random.integers(0, 2**63, size=2, dtype=np.int64)]
+        sensor = None if self._ft_chain is None else np.random.default_rng([*words, _SENSOR_STREAM])
+        scene = None if self._randomizer is None else np.random.default_rng([*words, _SCENE_STREAM])
+        return np.random.default_rng(words[0]), np.random.default_rng(words[1]), sensor, scene
 
     def _draw_hole(self, hole: Any, rng: np.random.Generator) -> np.ndarray:
         train = np.asarray(self.config.scene.train_hole_xy, dtype=float)
@@ -349,6 +393,8 @@ class PegInHoleEnv(gym.Env):
             if progress.ended(thresholds):  # the first terminal event decides; physics stops there
                 break
         self._wrench = wrenches[:end].mean(axis=0)
+        if self._ft_chain is not None:
+            self._sensed = self._ft_chain.step(wrenches[:end], end * self.config.scene.timestep)
         self._progress = progress
 
     def _check_warnings(self) -> None:
@@ -410,14 +456,17 @@ class PegInHoleEnv(gym.Env):
         return "align" if self._progress.touched else "approach"
 
     def _observation(self) -> dict:
+        wrench = self._wrench if self._ft_chain is None else self._sensed
         obs = {
-            "ft": self.ft_sensor.measure(self._wrench, self.np_random).astype(np.float32),
+            "ft": self.ft_sensor.measure(wrench, self.np_random).astype(np.float32),
             "ee": self.tip().astype(np.float32),
         }
         if self.config.observe_image:
             if self._wrist is None:
                 self._wrist = wrist_camera(self.model, self.config.scene.image_size)
             obs["image"] = self._wrist.render(self.data)
+            if self._randomizer is not None:
+                obs["image"] = self._randomizer.camera(obs["image"])
         return obs
 
     def _info(self) -> dict:
