@@ -93,24 +93,35 @@ def run() -> list[Figure]:
                            f"bare mj_step(nstep=50){' + render' if image else ''}: {bare:.0f} steps/s; "
                            f"best of {ROUNDS} alternating rounds"))
     figs.append(_render_ms())
+    figs.append(_render_ms(randomized=True))
     return figs
 
 
-def _render_ms() -> Figure:
+def _render_ms(randomized: bool = False) -> Figure:
+    """One 60x60 wrist frame; ``randomized``: the domain-randomised scene (checker table,
+    distractors) and the camera's image effects (gains, pixel noise) included (target < 2 ms)."""
+    from pih.sim.randomize import SceneRandomizer, build_randomizable_model
     from pih.sim.render import wrist_camera
     from pih.sim.scene import SceneConfig, build_model
 
-    model = build_model(SceneConfig())
+    scene = SceneConfig()
+    model = build_randomizable_model(scene) if randomized else build_model(scene)
     data = mujoco.MjData(model)
+    look = SceneRandomizer(model) if randomized else None
+    if look is not None:
+        look.draw(model, np.asarray(scene.train_hole_xy), scene.platform_half_size, np.random.default_rng(0))
     mujoco.mj_forward(model, data)
     cam = wrist_camera(model, 60)
     n = 500
 
     def render() -> int:
         for _ in range(n):
-            cam.render(data)
+            image = cam.render(data)
+            if look is not None:
+                look.camera(image)
         return n
 
     rate = best_rate(render)
     cam.close()
-    return Figure("render 60x60 wrist frame", 1e3 / rate, "ms/frame")
+    name = "render 60x60 wrist frame, domain randomised" if randomized else "render 60x60 wrist frame"
+    return Figure(name, 1e3 / rate, "ms/frame")
