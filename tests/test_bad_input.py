@@ -126,6 +126,11 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "unknown-controller": (_train("{i.demos}", controller="resnet+foo"), "unknown controller 'resnet+foo'", None),
     "unknown-preset": (lambda i: ["reproduce", "--preset", "huge", "--out", str(i.tmp / "study"), "--no-progress"],
                        "unknown preset 'huge'", None),
+    "unknown-conditions-collect": (lambda i: ["collect", "--episodes", "2", "--workers", "1", "--conditions", "tilt",
+                                              "--out", str(i.tmp / "d.hdf5"), "--no-progress"],
+                                   "unknown conditions 'tilt'; choose one of: ideal, noise, visual, real", None),
+    "unknown-conditions-eval": (lambda i: ["eval", "--checkpoint", str(i.checkpoint), "--conditions", "arm6",
+                                           "--no-progress"], "unknown conditions 'arm6'", None),
     # settings
     "negative-clearance": (_eval_in("negative.json", {"clearance": -0.0007}),
                            "negative.json: invalid scene setting: clearance must be positive", None),

@@ -30,6 +30,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="scripted: the paper's approach-align-insert demonstrator (default); force-aware: the same "
                         "moves from the measured state, plus backing off, yielding to the wall and re-aligning "
                         "when blocked (pih.force_expert)")
+    p.add_argument("--conditions", default="ideal", metavar="NAME",
+                   help="testbed conditions (pih.envs.conditions): ideal (default, today's testbed), noise (F/T "
+                        "sensor realism), visual (domain randomisation), real (both); recorded in the env config")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection with the same settings")
     p.add_argument("--force", action="store_true", help="start over, replacing an existing output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -41,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     """Collect as ``args`` say; print the summary line; exit status 0."""
     from pih.data.demos import collect
     from pih.data.noise import NoiseInjection
+    from pih.envs.conditions import IDEAL, env_config_for
     from pih.errors import PihError
     from pih.force_expert import ForceAwareConfig
 
@@ -49,10 +53,12 @@ def run(args: argparse.Namespace) -> int:
         raise PihError("--noise-episodes and --noise-steps need --noise SIGMA_MM")
     given = {k: v for k, v in fractions.items() if v is not None}
     noise = NoiseInjection.from_cli(args.noise, **given) if args.noise else None
+    env_config = env_config_for(args.conditions)
     summary = collect(
         out=args.out, episodes=args.episodes, seed=args.seed, hole=args.hole, workers=args.workers,
         resume=args.resume, force=args.force, progress=not args.no_progress, noise=noise,
         expert_config=ForceAwareConfig() if args.expert == "force-aware" else None,
+        env_config=None if args.conditions == IDEAL else env_config,
     )
     print(summary.line())
     return 0

@@ -33,6 +33,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "successes (--trace failures); default off")
     p.add_argument("--env-config", type=Path, default=None,
                    help="JSON of an EnvConfig to evaluate in (default: the checkpoint's); its observations must match")
+    p.add_argument("--conditions", default=None, metavar="NAME",
+                   help="evaluate under these testbed conditions (pih.envs.conditions: ideal, noise, visual, real), "
+                        "applied to the checkpoint's env config (or --env-config); default: that config as it is")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -82,6 +85,10 @@ def _check_args(args: argparse.Namespace) -> None:
         raise PihError(f"{args.json} already exists; use --force to overwrite it")
     if args.hole not in ("auto", "fixed", "random"):
         raise PihError(f"unknown --hole {args.hole!r}; use fixed, random or auto")
+    if args.conditions is not None:
+        from pih.envs.conditions import get_conditions
+
+        get_conditions(args.conditions)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     source = _source(args)
     env_config = _env_config(args.env_config)
+    if args.conditions is not None:
+        from pih.envs.conditions import env_config_for
+
+        env_config = env_config_for(args.conditions, env_config or source.env_config())
     settings = EvalSettings(episodes=args.episodes, hole=resolve_hole(args.hole, source), seed=args.seed,
                             batch=args.batch, max_steps=args.max_steps, trace=args.trace)
     from pih.threads import parallel_workers

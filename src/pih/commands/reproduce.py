@@ -32,6 +32,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="remedy rows beyond the paper for the goal-independent controllers (x.1, x.4, x.7) at K = 1: "
                         "comma-separated names from dagger, dart, clip, shift, chunk, force-dart, dagger+dart, or all "
                         "(pih.study.remedies); each is paired with the study's own network on the same starts")
+    p.add_argument("--conditions", default="ideal", metavar="NAME",
+                   help="testbed conditions of the collection and every evaluation (pih.envs.conditions): ideal "
+                        "(default, today's testbed), noise, visual, real; use its own --out folder")
     p.add_argument("--force", action="store_true", help="recompute everything, ignoring the cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise PihError(f"--workers must be >= 1, got {args.workers}")
     settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes, imagenet_weights=args.imagenet_weights,
-                       remedies=parse_remedies(args.remedies))
+                       remedies=parse_remedies(args.remedies), conditions=args.conditions)
     selection = None if args.networks is None else tuple(s.strip() for s in args.networks.split(",") if s.strip())
     options = Options(root=args.out, executor=args.executor, address=args.ray_address, workers=args.workers or 0,
                       selection=selection, force=args.force, progress=not args.no_progress,

@@ -69,8 +69,13 @@ class StudySettings:
 
     remedies: tuple[str, ...] = ()
     """Remedy rows beyond the paper (:mod:`pih.study.remedies`, ``pih reproduce --remedies``)."""
+    conditions: str = "ideal"
+    """Testbed conditions of the collections and evaluations (:mod:`pih.envs.conditions`,
+    ``pih reproduce --conditions``); only a non-ideal set enters the settings' JSON and the tasks' params."""
 
     def __post_init__(self) -> None:
+        from pih.envs.conditions import CONDITIONS
+
         object.__setattr__(self, "remedies", tuple(self.remedies))
         checks = [
             (self.demos >= 5, "demos must be >= 5 (the 60/20/20 split needs a demo in each part)"),
@@ -80,6 +85,7 @@ class StudySettings:
             (self.episodes >= 1, "episodes must be >= 1"),
             (self.eval_batch >= 1, "eval_batch must be >= 1"),
             (self.max_steps is None or self.max_steps >= 1, "max_steps must be >= 1"),
+            (self.conditions in CONDITIONS, f"conditions must be one of {', '.join(CONDITIONS)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -97,6 +103,8 @@ class StudySettings:
         d["trajectory_offset"] = list(self.trajectory_offset)
         d["confounder_encoders"] = list(self.confounder_encoders)
         d["remedies"] = list(self.remedies)
+        if self.conditions == "ideal":  # the studies before condition sets keep their settings' JSON
+            del d["conditions"]
         return d
 
 
@@ -130,7 +138,8 @@ PRESETS: dict[str, StudySettings] = {
 
 
 def resolve(preset: str, seeds: int | None = None, episodes: int | None = None,
-            imagenet_weights: Path | None = None, remedies: tuple[str, ...] = ()) -> StudySettings:
+            imagenet_weights: Path | None = None, remedies: tuple[str, ...] = (),
+            conditions: str = "ideal") -> StudySettings:
     """The preset called ``preset`` with the given overrides; :class:`PihError` for an unknown
     name, or for an ``imagenet_weights`` file that is missing, is not a ResNet18 state dict, or is
     given to a preset without confounder rows."""
@@ -139,6 +148,10 @@ def resolve(preset: str, seeds: int | None = None, episodes: int | None = None,
     changes: dict = {k: v for k, v in {"seeds": seeds, "episodes": episodes}.items() if v is not None}
     if remedies:
         changes["remedies"] = tuple(remedies)
+    if conditions != "ideal":
+        from pih.envs.conditions import get_conditions
+
+        changes["conditions"] = get_conditions(conditions).name
     if imagenet_weights is not None:
         if not PRESETS[preset].confounders:
             raise PihError(f"--imagenet-weights adds confounder rows, which preset {preset!r} has none of; "

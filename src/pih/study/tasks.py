@@ -216,10 +216,18 @@ def _train_params(s: StudySettings, net: Network) -> dict:
 
 def eval_params(s: StudySettings, hole: Any, episodes: int | None = None, peg_offset: Any = None,
                 batch: int | None = None, trace: str | None = None) -> dict:
-    """The :class:`pih.evaluate.EvalSettings` of a study evaluation, as a dict."""
+    """The :class:`pih.evaluate.EvalSettings` of a study evaluation, as a dict (plus the
+    study's condition set when it is not ideal)."""
     return {"episodes": episodes or s.episodes, "hole": hole, "seed": s.eval_seed,
             "batch": batch or s.eval_batch, "max_steps": s.max_steps,
-            "peg_offset": None if peg_offset is None else list(peg_offset), "trace": trace or s.trace}
+            "peg_offset": None if peg_offset is None else list(peg_offset), "trace": trace or s.trace,
+            **conditions_params(s)}
+
+
+def conditions_params(s: StudySettings) -> dict:
+    """``{"conditions": name}`` for a non-ideal condition set, else nothing: the ideal study's
+    collection and evaluation keys stay what they were before condition sets existed."""
+    return {} if s.conditions == "ideal" else {"conditions": s.conditions}
 
 
 def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
@@ -228,7 +236,8 @@ def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
     ``weights_files``: encoder weights given as files (``{"imagenet": path}`` for
     ``s.imagenet_sha256``), which a ``weights`` task copies into the study folder."""
     g = Graph()
-    g.add(Task("collect", "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed"},
+    collect_params = {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed", **conditions_params(s)}
+    g.add(Task("collect", "collect", collect_params,
                output="data/demos.hdf5", exclusive=True))
     if s.imagenet_sha256:
         source = (weights_files or {}).get("imagenet")
@@ -294,7 +303,8 @@ def _remedy_tasks(g: Graph, s: StudySettings, net: Network, study_encoder: tuple
     if remedy.data_name is not None:
         data = f"collect-{remedy.data_name}"
         if data not in g.tasks:
-            g.add(Task(data, "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed", **remedy.collect},
+            g.add(Task(data, "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed", **remedy.collect,
+                                         **conditions_params(s)},
                        output=f"data/demos-{remedy.data_name}.hdf5", exclusive=True))
             pre = tuple(d for d in study_encoder if d.startswith(("pretrain", "weights-")))
             g.add(Task(f"features@{remedy.data_name}", "features", {"encoder_weights": s.encoder_weights},
@@ -534,15 +544,17 @@ def _collect(ctx: Context) -> dict:
     from pih.data.demos import collect
 
     from pih.data.noise import NoiseInjection
+    from pih.envs.conditions import env_config_for
     from pih.force_expert import FORCE_AWARE, ForceAwareConfig
 
     p = ctx.params
     workers = max(1, min(ctx.cores, p["episodes"] // EPISODES_PER_COLLECT_WORKER))
     noise = NoiseInjection.from_dict(p["noise"]) if p.get("noise") else None
     expert = ForceAwareConfig() if p.get("expert") == FORCE_AWARE else None
+    env = env_config_for(p["conditions"]) if "conditions" in p else None
     summary = resume_or_restart(ctx, lambda resume: collect(
         ctx.out, episodes=p["episodes"], seed=p["seed"], hole=p["hole"], workers=workers, resume=resume,
-        force=not resume, progress=False, noise=noise, expert_config=expert))
+        force=not resume, progress=False, noise=noise, expert_config=expert, env_config=env))
     return {"episodes": summary.episodes, "outcomes": summary.outcomes, "samples": summary.samples,
             "splits": summary.splits}
 
@@ -652,17 +664,20 @@ def trained_run(path: Path) -> Path:
 
 @kind("eval")
 def _eval(ctx: Context) -> dict:
+    from pih.envs.conditions import env_config_for
     from pih.evaluate import CheckpointSource, EvalSettings, ExpertSource, evaluate
 
     p = dict(ctx.params)
     policy = p.pop("policy")
     settings = _eval_settings(p)
+    conditions = p.pop("conditions", None)
     if policy == "expert":
-        source: Any = ExpertSource()
+        source: Any = ExpertSource(env=None if conditions is None else env_config_for(conditions))
     else:
         (dep,) = ctx.run.task.deps
         source = CheckpointSource(trained_run(ctx.input(dep)))
-    record = evaluate(source, settings, workers=1)
+    env = None if conditions is None else env_config_for(conditions, source.env_config())
+    record = evaluate(source, settings, workers=1, env_config=env)
     write_json(ctx.out, record)
     return {"summary": record["summary"]}
 

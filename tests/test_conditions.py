@@ -1,0 +1,109 @@
+"""Named condition sets (issue 12, section 4): every set round-trips through JSON, ``ideal`` is
+today's testbed exactly, a set reaches the collection's file and the study's tasks, and the ideal
+study's task keys are the ones it had before condition sets existed."""
+
+from __future__ import annotations
+
+import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads)
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from pih.cli import main
+from pih.data.demos import open_demos
+from pih.envs.conditions import CONDITIONS, ConditionSet, env_config_for, get_conditions
+from pih.envs.peg_in_hole import EnvConfig
+from pih.errors import PihError
+from pih.sim.ft_realism import FTRealism
+from pih.sim.scene import SceneConfig
+from pih.study.presets import PRESETS, resolve
+from pih.study.tasks import build_graph
+
+
+@pytest.mark.parametrize("name", sorted(CONDITIONS))
+def test_every_condition_set_round_trips_through_json(name: str) -> None:
+    conditions = get_conditions(name)
+    assert ConditionSet.from_dict(json.loads(json.dumps(conditions.to_dict()))) == conditions
+    cfg = env_config_for(name)
+    again = EnvConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg and again.conditions == name
+
+
+def test_the_registry_holds_what_exists_and_real_is_the_union() -> None:
+    assert list(CONDITIONS) == ["ideal", "noise", "visual", "real"]  # tilt and arm6 do not exist yet
+    real, noise, visual = (get_conditions(n) for n in ("real", "noise", "visual"))
+    assert real.ft_realism == noise.ft_realism == FTRealism() and noise.domain_randomization is False
+    assert real.domain_randomization and visual.domain_randomization and visual.ft_realism is None
+
+
+def test_ideal_is_todays_testbed_and_its_json_is_unchanged() -> None:
+    assert env_config_for("ideal") == EnvConfig()
+    d = EnvConfig().to_dict()
+    assert not {"ft_realism", "domain_randomization", "conditions"} & set(d)  # old readers and keys unaffected
+    old = {k: v for k, v in d.items()}  # a file written before condition sets: reads as ideal
+    assert EnvConfig.from_dict(old).conditions == "ideal"
+
+
+def test_a_set_patches_only_the_realism_of_a_base_config() -> None:
+    base = EnvConfig(scene=SceneConfig(clearance=0.001), observe_image=False)
+    cfg = env_config_for("real", base)
+    assert cfg.scene == base.scene and cfg.observe_image is False
+    assert cfg.ft_realism == FTRealism() and cfg.domain_randomization and cfg.conditions == "real"
+    assert env_config_for("ideal", cfg) == dataclasses.replace(base)
+
+
+def test_unknown_name_lists_the_valid_ones() -> None:
+    with pytest.raises(PihError, match="unknown conditions 'tilt'; choose one of: ideal, noise, visual, real"):
+        get_conditions("tilt")
+
+
+@pytest.mark.parametrize("argv", [
+    ["collect", "--episodes", "2", "--workers", "1", "--no-progress", "--conditions", "foggy"],
+    ["eval", "--expert", "--episodes", "1", "--no-progress", "--conditions", "foggy"],
+    ["reproduce", "--preset", "smoke", "--no-progress", "--conditions", "foggy"],
+], ids=["collect", "eval", "reproduce"])
+def test_cli_unknown_conditions_is_one_line_exit_2(argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture) -> None:
+    monkeypatch.chdir(tmp_path)
+    status = main(argv)
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1 and "unknown conditions 'foggy'" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_collect_with_noise_writes_the_settings_into_the_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "noise.hdf5"
+    assert main(["collect", "--episodes", "2", "--out", str(out), "--workers", "1", "--no-progress",
+                 "--conditions", "noise"]) == 0
+    assert capsys.readouterr().out.startswith("2 episodes (full 2)")  # the expert still inserts
+    with open_demos(out) as demos:
+        assert demos.env_config == env_config_for("noise")
+        assert demos.attrs["env_config"]["conditions"] == "noise"
+        assert demos.attrs["env_config"]["ft_realism"]["noise_std"] == list(FTRealism().noise_std)
+
+
+def test_eval_under_a_set_records_it(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "e.json"
+    assert main(["eval", "--expert", "--episodes", "2", "--max-steps", "5", "--workers", "1", "--no-progress",
+                 "--conditions", "real", "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert EnvConfig.from_dict(record["env_config"]) == env_config_for("real")
+
+
+def test_the_study_passes_a_set_to_collections_and_evaluations_only() -> None:
+    ideal = build_graph(PRESETS["smoke"])
+    assert all("conditions" not in t.params for t in ideal.tasks.values())
+    assert "conditions" not in PRESETS["smoke"].to_dict()
+    noisy_settings = resolve("smoke", conditions="noise")
+    assert noisy_settings.to_dict()["conditions"] == "noise"
+    noisy = build_graph(noisy_settings)
+    assert ideal.tasks.keys() == noisy.tasks.keys()
+    for name, task in noisy.tasks.items():
+        has = task.params.get("conditions") == "noise"
+        assert has == (task.kind in ("collect", "eval")), name
+        if not has:
+            assert task.params == ideal.tasks[name].params
+    ideal_keys, noisy_keys = ideal.keys(), noisy.keys()
+    assert ideal_keys["collect"] != noisy_keys["collect"]
