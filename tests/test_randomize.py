@@ -114,3 +114,20 @@ def test_distractors_are_visual_only_and_off_the_platform() -> None:
         assert 40 <= shown <= 80  # one or two per episode
     finally:
         env.close()
+
+
+def test_check_env_passes_under_the_real_conditions() -> None:
+    import warnings
+
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    from pih.envs import ENV_ID
+
+    env = gym.make(ENV_ID, config=EnvConfig(domain_randomization=True, ft_realism=FTRealism()))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(env.unwrapped)  # includes: the same reset seed gives the same observation
+    finally:
+        env.close()
