@@ -9,7 +9,7 @@ from typing import Sequence
 
 from pih.envs.outcomes import OUTCOMES
 from pih.study.questions import Answer
-from pih.study.report import Pooled, Row, _figure, _full_cell, _save, _seeds_cell
+from pih.study.report import Pooled, Row, _figure, _full_cell, _save, _seeds_cell, answers_table
 
 REMEDY_TAG = "@remedy-"
 
@@ -52,14 +52,7 @@ def remedies_markdown(rows: Sequence[Row], answers: Sequence[Answer]) -> list[st
     paired = [a for a in answers if a.question.scope.startswith("remedy")]
     if paired:
         lines += ["", "Each remedy against the paper's recipe on the same network, paired over (training seed, "
-                      "initial condition): difference in full-insertion points.", "",
-                  "| Remedy | Comparison (a vs b) | Scope | n pairs | a % | b % | Effect [95% CI] | a only / b only "
-                  "| McNemar p | Verdict |", "|---|---|---|---|---|---|---|---|---|---|"]
-        for a in paired:
-            e = a.effect
-            lines.append(f"| {a.question.question.removeprefix('remedy ')} | {a.question.label} | {a.question.scope} "
-                         f"| {e.n} | {e.a_full:.0f} | {e.b_full:.0f} | **{e.effect:+.1f}** [{e.low:+.1f}, {e.high:+.1f}] "
-                         f"| {e.a_only} / {e.b_only} | {e.p_exact:.2g} | **{a.verdict}** |")
+                      "initial condition): difference in full-insertion points.", "", *answers_table(paired)]
     return lines
 
 

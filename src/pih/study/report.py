@@ -384,8 +384,13 @@ def answers_markdown(answers: Sequence[Answer]) -> list[str]:
     """The paired comparisons as markdown lines (a table)."""
     if not answers:
         return []
-    lines = ["", "## The paper's questions, paired (difference in full-insertion points, a - b)", "",
-             "| Question | Comparison (a vs b) | Claim | Scope | n pairs | a % | b % | Effect [95% CI] "
+    lines = ["", "## The paper's questions, paired (difference in full-insertion points, a - b)", ""]
+    return lines + answers_table(answers)
+
+
+def answers_table(answers: Sequence[Answer]) -> list[str]:
+    """Paired answers as a markdown table: question, comparison, claim, scope, effect, verdict."""
+    lines = ["| Question | Comparison (a vs b) | Claim | Scope | n pairs | a % | b % | Effect [95% CI] "
              "| a only / b only | McNemar p | Verdict |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in answers:
         e = a.effect
