@@ -80,3 +80,16 @@ def test_an_unknown_remedy_is_one_line_and_exit_status_2(tmp_path: Path, capsys:
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "unknown remedy 'magic'" in err[0]
     assert not (tmp_path / "s").exists()
+
+
+def test_noise_injection_also_gets_rows_at_k2_and_k3_with_the_eef() -> None:
+    from pih.study.questions import remedy_questions
+
+    graph = build_graph(dataclasses.replace(PRESETS["smoke"], remedies=("dart", "clip")))
+    for k in (2, 3):
+        task = graph.tasks[f"train/{k}.4_resnet+ft_remedy-dart"]
+        assert "train/eef" in task.deps and task.params["horizon"] == k
+        assert "collect-dart" in task.deps
+        assert f"train/{k}.4_resnet+ft_remedy-clip" not in graph.tasks  # clip is a K = 1 remedy
+    labels = {q.label for q in remedy_questions(("dart",), ("resnet", "resnet+ft", "resnet+ft-feat"))}
+    assert {"K = 2 vs K = 1 with dart, x.1, x.4, x.7", "K = 3 vs K = 1 with dart, x.1, x.4, x.7"} <= labels

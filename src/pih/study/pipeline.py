@@ -224,11 +224,10 @@ def study_answers(evals: report.Evals, settings: StudySettings) -> list:
     from pih.study.questions import answers, confounder_questions, paper_questions
 
     from pih.study.questions import remedy_questions
-    from pih.study.remedies import REMEDY_HORIZONS
 
     variants = sorted({n.split("@", 1)[1] for n in evals.by_network if "@" in n and "@remedy-" not in n})
     qs = paper_questions() + (confounder_questions(variants, CONFOUNDER_CONTROLLERS) if variants else [])
-    qs += remedy_questions(settings.remedies, CONFOUNDER_CONTROLLERS, REMEDY_HORIZONS)
+    qs += remedy_questions(settings.remedies, CONFOUNDER_CONTROLLERS)
     return answers(evals.outcomes, qs)
 
 

@@ -185,17 +185,30 @@ def confounder_questions(variants: Sequence[str], controllers: Sequence[str]) ->
 
 
 # ---------------------------------------------------------------------------------------- remedies
-def remedy_questions(remedies: Sequence[str], controllers: Sequence[str], horizons: Sequence[int] = (1,)) -> list[Question]:
+def remedy_questions(remedies: Sequence[str], controllers: Sequence[str]) -> list[Question]:
     """Each remedy against the paper's recipe on the same network ID (paired over training seed
-    and initial condition, hole random): per controller, and pooled over ``controllers``
-    (x.1, x.4, x.7) and ``horizons``; the claim is that the remedy raises full insertion."""
+    and initial condition, hole random): at K = 1 pooled over ``controllers`` (x.1, x.4, x.7) and
+    per controller, the claim being that the remedy raises full insertion; at each further K of
+    the remedy (:attr:`pih.study.remedies.Remedy.horizons`) pooled over the controllers; and,
+    within the remedy, the paper's horizon claim K = k against K = 1."""
+    from pih.study.remedies import get_remedy
+
     subs = [CONTROLLER_ORDER.index(c) + 1 for c in controllers]
     qs: list[Question] = []
     for remedy in remedies:
         variant = f"remedy-{remedy}"
-        pairs = tuple((Side(f"{_sub(i, k)}@{variant}"), Side(_sub(i, k))) for k in horizons for i in subs)
-        qs.append(Question(f"remedy {remedy}", f"{remedy} vs the paper's recipe, x.{', x.'.join(map(str, subs))}",
-                           f"{remedy} raises full insertion", pairs, scope="remedy"))
-        qs += [Question(f"remedy {remedy}", f"{a.network_id} vs {b.network_id}", f"{remedy} helps {b.network_id}",
-                        ((a, b),), scope="remedy per controller") for a, b in pairs]
+        horizons = get_remedy(remedy).horizons
+        for k in horizons:
+            pairs = tuple((Side(f"{_sub(i, k)}@{variant}"), Side(_sub(i, k))) for i in subs)
+            at = "" if k == 1 else f" at K = {k}"
+            qs.append(Question(f"remedy {remedy}", f"{remedy} vs the paper's recipe, x.{', x.'.join(map(str, subs))}{at}",
+                               f"{remedy} raises full insertion{at}", pairs, scope="remedy"))
+            if k == 1:
+                qs += [Question(f"remedy {remedy}", f"{a.network_id} vs {b.network_id}", f"{remedy} helps {b.network_id}",
+                                ((a, b),), scope="remedy per controller") for a, b in pairs]
+        for k in (k for k in horizons if k > 1):
+            pairs = tuple((Side(f"{_sub(i, k)}@{variant}"), Side(f"{_sub(i, 1)}@{variant}")) for i in subs)
+            qs.append(Question(f"remedy {remedy}", f"K = {k} vs K = 1 with {remedy}, x.{', x.'.join(map(str, subs))}",
+                               f"with {remedy}, the {k}-step loss beats the 1-step loss", pairs,
+                               scope="remedy horizon"))
     return qs

@@ -5,7 +5,7 @@ the scripted or force-aware expert, :mod:`pih.data.noise`, :mod:`pih.force_exper
 training options (``train``: input clipping, image augmentation, action chunking), and the loop
 (``dagger``: :mod:`pih.dagger`). ``pih reproduce --remedies dart,dagger,...`` adds, for every
 goal-independent controller of :data:`pih.study.presets.CONFOUNDER_CONTROLLERS` at each horizon
-in :data:`REMEDY_HORIZONS` and every training seed, a row ``<id>@remedy-<name>`` trained with
+in its :attr:`Remedy.horizons` and every training seed, a row ``<id>@remedy-<name>`` trained with
 the remedy on the same data budget (1000 expert episodes; DAgger adds its rollouts, counted in
 the table) and evaluated on the same initial conditions as the study's own networks, so each
 remedy is a paired comparison with the paper's recipe.
@@ -22,7 +22,9 @@ from typing import Any, Mapping
 from pih.errors import PihError
 
 REMEDY_HORIZONS: tuple[int, ...] = (1,)
-"""Horizons whose goal-independent networks get remedy rows (K = 1: the remedies alone)."""
+"""Horizons every remedy's rows have (K = 1: the remedies alone); a remedy can add more
+(:attr:`Remedy.horizons`: ``dart`` has K = 1, 2, 3, so the paper's multi-step claim is tested
+on recovery data)."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,8 @@ class Remedy:
     dagger: Mapping[str, Any] = field(default_factory=dict)
     """:class:`pih.dagger.DaggerConfig` settings (rounds, episodes, beta, beta_decay, hole, seed);
     empty: no DAgger."""
+    horizons: tuple[int, ...] = (1,)
+    """K of the rows it gets (K > 1: trained with the multi-step loss and the EEf, as the paper's)."""
     data: str | None = None
     """Name of its demonstration file (``data/demos-<data>.hdf5``) when ``collect`` is set; remedies
     with the same collection share it."""
@@ -66,7 +70,8 @@ def dagger_settings(remedy: "Remedy", demos: int, max_steps: int | None) -> dict
 REMEDIES: dict[str, Remedy] = {r.name: r for r in (
     Remedy("dagger", "DAgger, 2 rounds x 200 rollouts, force-aware labels", dagger=DAGGER),
     Remedy("dart", "noise injection (DART, 0.3 mm per axis, every step)",
-           collect={"noise": {"sigma": [DART_SIGMA_M] * 3, "episodes": 1.0, "steps": 1.0}}, data="dart"),
+           collect={"noise": {"sigma": [DART_SIGMA_M] * 3, "episodes": 1.0, "steps": 1.0}}, data="dart",
+           horizons=(1, 2, 3)),
     Remedy("clip", "F/T and tip inputs clipped to the training range", train={"input_conditioning": "clip"}),
     Remedy("shift", "random-shift image augmentation (4 cached copies, 4 px)", train={"augment": "shift"}),
     Remedy("chunk", "action chunking, H = 4, temporal ensembling", train={"chunk": 4}),

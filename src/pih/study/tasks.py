@@ -186,16 +186,17 @@ def confounder_networks(settings: StudySettings, selection: Sequence[str] | None
 def remedy_networks(settings: StudySettings, selection: Sequence[str] | None = None) -> list[Network]:
     """The remedy rows (:mod:`pih.study.remedies`): each remedy of ``settings.remedies`` for each
     goal-independent controller of ``CONFOUNDER_CONTROLLERS`` at each horizon of
-    ``REMEDY_HORIZONS`` and every seed."""
-    from pih.study.remedies import REMEDY_HORIZONS
+    the remedy's horizons and every seed."""
+    from pih.study.remedies import get_remedy
 
     out = []
     for seed in range(settings.seeds):
-        for k in REMEDY_HORIZONS:
+        for k in sorted({k for r in settings.remedies for k in get_remedy(r).horizons}):
             for controller in CONFOUNDER_CONTROLLERS:
                 nid = network_id(controller, k)
                 if selection is None or nid in selection:
-                    out += [Network(nid, controller, k, seed, remedy=r) for r in settings.remedies]
+                    out += [Network(nid, controller, k, seed, remedy=r) for r in settings.remedies
+                            if k in get_remedy(r).horizons]
     return out
 
 
