@@ -653,13 +653,14 @@ def _dagger(ctx: Context) -> dict:
 
 
 def trained_run(path: Path) -> Path:
-    """The run folder a ``train`` or ``dagger`` task's output holds (DAgger's last round)."""
+    """The run folder a ``train`` or ``dagger`` task's output holds (DAgger's last round, which
+    always lies inside ``path``; found relative to it, so a moved study folder still resolves)."""
     from pih.dagger import DAGGER_FILE
 
     marker = Path(path) / DAGGER_FILE
     if marker.is_file():
         rounds = read_json(marker, "DAgger record")["rounds"]
-        return Path(rounds[-1]["run"])
+        return Path(path) / f"round_{int(rounds[-1]['round'])}"
     return Path(path)
 
 
