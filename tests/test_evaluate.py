@@ -333,3 +333,51 @@ def test_unknown_trace_mode_is_a_pih_error() -> None:
 
     with pytest.raises(PihError, match="trace 'some'"):
         EvalSettings(trace="some")
+
+
+# ------------------------------------------------------------------ env reuse within a process
+def test_reused_envs_give_the_records_of_fresh_ones() -> None:
+    """Evaluation takes its envs from the process's pool: episodes run in envs that already ran
+    others (tilted, randomised, with the sensor chain) record exactly what fresh envs record."""
+    from pih.envs.conditions import env_config_for
+    from pih.envs.pool import PROCESS_POOL
+
+    config = dataclasses.replace(env_config_for("tilt"), domain_randomization=True)
+    config = dataclasses.replace(config, ft_realism=env_config_for("noise").ft_realism)
+    settings = EvalSettings(episodes=2, hole="random", seed=5, batch=2, max_steps=40, trace="all")
+    PROCESS_POOL.clear()
+    fresh = evaluate(ExpertSource(), settings, env_config=config)
+    built = list(PROCESS_POOL._idle)
+    assert len(built) == 2, "the chunk's envs wait in the pool"
+    evaluate(ExpertSource(), dataclasses.replace(settings, seed=6, hole="fixed"), env_config=config)
+    assert sorted(map(id, PROCESS_POOL._idle)) == sorted(map(id, built)), "the second chunk reused them"
+    again = evaluate(ExpertSource(), settings, env_config=config)
+    assert strip_timing(again) == strip_timing(fresh)
+    evaluate(ExpertSource(), dataclasses.replace(settings, episodes=1))  # another configuration
+    assert not set(map(id, PROCESS_POOL._idle)) & set(map(id, built)), "the other configuration's envs were closed"
+    PROCESS_POOL.clear()
+
+
+class _FakeEnv:
+    def __init__(self) -> None:
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_env_pool_reuses_one_configuration_and_closes_the_rest() -> None:
+    from pih.envs.conditions import env_config_for
+    from pih.envs.pool import EnvPool
+
+    pool, a, b = EnvPool(), env_config_for("ideal"), env_config_for("tilt")
+    first = pool.take(a, None, 3, _FakeEnv)
+    pool.give(a, None, first)
+    again = pool.take(a, None, 4, _FakeEnv)
+    assert len(again) == 4 and len(set(map(id, again)) & set(map(id, first))) == 3 and len(pool) == 0
+    pool.give(a, None, again)
+    assert pool.take(a, "rgb_array", 1, _FakeEnv)[0] not in again, "a video env is another configuration"
+    assert all(env.closed for env in again), "taking another configuration closed the idle envs"
+    late = [_FakeEnv()]
+    pool.give(b, None, late)
+    assert late[0].closed and len(pool) == 0, "envs of a configuration the pool moved on from are closed"

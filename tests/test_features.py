@@ -79,6 +79,43 @@ def test_read_dataset_matches_load_split(demos: Path) -> None:
             np.testing.assert_array_equal(split[key], reference[key])
 
 
+def test_read_dataset_is_remembered_for_the_file_as_it_is_on_disk(demos: Path, tmp_path: Path) -> None:
+    """A second read of an unchanged file gives equal arrays, each call its own copies; a file
+    rewritten in place (new content, new modification time) is read again."""
+    import os
+
+    path = tmp_path / "demos.hdf5"
+    shutil.copyfile(demos, path)
+    first = features.read_dataset(path, ["actions"])
+    first.splits["train"]["actions"][:] = 7.0  # a caller scribbling on its copy
+    second = features.read_dataset(path, ["actions"])
+    reference = load_split(path, "train", ["actions"])
+    np.testing.assert_array_equal(second.splits["train"]["actions"], reference["actions"])
+    with h5py.File(path, "r+") as f:
+        f[f"data/{reference.demos[0]}/actions"][0, 0] += 1.0
+    os.utime(path, ns=(os.stat(path).st_atime_ns, os.stat(path).st_mtime_ns + 10**9))
+    third = features.read_dataset(path, ["actions"])
+    assert third.splits["train"].demos == reference.demos
+    changed = load_split(path, "train", ["actions"])["actions"]
+    np.testing.assert_array_equal(third.splits["train"]["actions"], changed)
+    assert changed[0, 0] == reference["actions"][0, 0] + np.float32(1.0)
+
+
+def test_checkpoints_with_one_encoder_share_its_frozen_function() -> None:
+    """The frozen oneDNN encoder is built once per process for the same weights (an evaluation
+    worker loads one checkpoint after another) and gives the features a fresh one gives."""
+    from pih.policies.encoders import inference_encoder, random_encoder, shared_inference_encoder
+
+    encoder, twin = _encoder_with_trained_statistics(), _encoder_with_trained_statistics()
+    fast, name = shared_inference_encoder(encoder)
+    assert name == "onednn-frozen" and shared_inference_encoder(twin)[0] is fast, "equal weights share it"
+    other = shared_inference_encoder(random_encoder(0))[0]
+    assert other is not fast, "other weights get their own"
+    images = torch.randint(0, 256, (5, 60, 60, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        torch.testing.assert_close(fast(images), inference_encoder(twin)[0](images), rtol=0, atol=0)
+
+
 def test_split_features_concatenate_in_mask_order(demos: Path) -> None:
     cached = features.image_features(demos, resolve_encoder_weights("random"), progress=False)
     split = features.read_dataset(demos, ["actions"]).splits["train"]

@@ -324,9 +324,32 @@ def make_env(env_config: EnvConfig, keys: Sequence[str], video: bool) -> Any:
     import pih  # noqa: F401  (registers the env)
     from pih.envs import ENV_ID
 
+    return gym.make(ENV_ID, config=_env_config_for(env_config, keys, video), render_mode=_render_mode(video))
+
+
+def _env_config_for(env_config: EnvConfig, keys: Sequence[str], video: bool) -> EnvConfig:
     if "image" not in keys and not video:
-        env_config = dataclasses.replace(env_config, observe_image=False)
-    return gym.make(ENV_ID, config=env_config, render_mode="rgb_array" if video else None)
+        return dataclasses.replace(env_config, observe_image=False)
+    return env_config
+
+
+def _render_mode(video: bool) -> str | None:
+    return "rgb_array" if video else None
+
+
+def _take_envs(env_config: EnvConfig, keys: Sequence[str], video: bool, n: int) -> list[Any]:
+    """``n`` envs for a chunk from this process's :data:`pih.envs.pool.PROCESS_POOL` (built
+    envs of the same configuration are reused; a reset decides an episode by its seed alone)."""
+    from pih.envs.pool import PROCESS_POOL
+
+    config = _env_config_for(env_config, keys, video)
+    return PROCESS_POOL.take(config, _render_mode(video), n, lambda: make_env(env_config, keys, video))
+
+
+def _give_envs(env_config: EnvConfig, keys: Sequence[str], video: bool, envs: list[Any]) -> None:
+    from pih.envs.pool import PROCESS_POOL
+
+    PROCESS_POOL.give(_env_config_for(env_config, keys, video), _render_mode(video), envs)
 
 
 def check_compatible(trained: EnvConfig, target: EnvConfig, keys: Sequence[str], what: str) -> None:
@@ -538,10 +561,11 @@ def run_chunk(
     """Roll out ``episodes`` (indices) in lockstep, one env each, in this process.
 
     Every step the running episodes' observations are stacked ``(B, ...)`` and ``policy`` returns
-    ``(B, 3)`` actions. Returns the records in episode order; videos go to ``video_dir``.
+    ``(B, 3)`` actions. Returns the records in episode order; videos go to ``video_dir``. The envs
+    come from, and go back to, this process's :mod:`pih.envs.pool` (about 30 ms each to build).
     """
     video = video_dir is not None
-    envs = [make_env(env_config, policy.keys, video) for _ in episodes]
+    envs = _take_envs(env_config, policy.keys, video, len(episodes))
     try:
         slots = [_start(env, ep, settings, policy, video) for env, ep in zip(envs, episodes)]
         while running := [s for s in slots if not s.done]:
@@ -550,10 +574,13 @@ def run_chunk(
                 _advance(slot, action, settings.max_steps, video)
                 if slot.done:
                     _finish(slot, video_dir, on_episode)
-        return [s.record() for s in slots]
-    finally:
-        for env in envs:
+        records = [s.record() for s in slots]
+    except BaseException:
+        for env in envs:  # a chunk that failed half-way gives nothing back
             env.close()
+        raise
+    _give_envs(env_config, policy.keys, video, envs)
+    return records
 
 
 def _finish(slot: _Slot, video_dir: Path | None, on_episode: Callable[[EpisodeRecord], None] | None) -> None:

@@ -18,6 +18,8 @@ one-line :class:`PihError`); :func:`read_dataset` is the trainer's one read of t
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -47,10 +49,43 @@ class Dataset:
 
 def read_dataset(path: Path, keys: Sequence[str]) -> Dataset:
     """Open (and validate) the file once and read arrays ``keys`` of the train, valid and test
-    splits, each concatenated over its demos in mask order. :class:`PihError` on an empty split."""
-    with open_demos(path) as demos:
-        splits = {split: _split_arrays(demos, split, keys) for split in SPLITS}
-        return Dataset(demos.attrs["env_config"], splits)
+    splits, each concatenated over its demos in mask order. :class:`PihError` on an empty split.
+
+    Without images the result is remembered for the file as it is on disk (path, inode, size and
+    modification time in ns): a study's worker trains one network after another on the same file,
+    and validating and reading its 1000 demos costs about 2 s each time. Every call gets its own
+    copies of the arrays."""
+    path = Path(path)
+    identity = _file_identity(path) if "image" not in keys else None
+    key = None if identity is None else (identity, tuple(keys))
+    if key is None or key not in _READ:
+        with open_demos(path) as demos:
+            dataset = Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, keys) for split in SPLITS})
+        if key is None:
+            return dataset
+        _READ.clear()  # one file's arrays at a time
+        _READ[key] = dataset
+    return _copy_dataset(_READ[key])
+
+
+_READ: dict[tuple, Dataset] = {}
+"""The last image-free :func:`read_dataset` of this process, by (file identity, keys)."""
+
+
+def _file_identity(path: Path) -> tuple | None:
+    try:
+        st = path.resolve().stat()
+    except OSError:
+        return None  # open_demos says what is wrong
+    return (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _copy_dataset(dataset: Dataset) -> Dataset:
+    splits = {name: dataclasses.replace(split, arrays={k: v.copy() for k, v in split.arrays.items()},
+                                        episode=split.episode.copy(), step=split.step.copy(),
+                                        starts=split.starts.copy(), demos=list(split.demos))
+              for name, split in dataset.splits.items()}
+    return Dataset(copy.deepcopy(dataset.env_config), splits)
 
 
 def _split_arrays(demos: DemoFile, split: str, keys: Sequence[str]) -> SplitArrays:

@@ -141,6 +141,41 @@ def inference_encoder(encoder: ImageEncoder, image_shape: tuple[int, int, int] =
     return fast, "onednn-frozen"
 
 
+_FROZEN: dict[tuple[str, tuple[int, int, int]], tuple[InferenceFn, str]] = {}
+"""This process's frozen encoders by (digest of the weights, image shape); see :func:`shared_inference_encoder`."""
+_FROZEN_KEEP = 2
+
+
+def weights_digest(module: nn.Module) -> str:
+    """SHA-256 (hex) of ``module``'s state (names, dtypes, shapes and bytes, in state-dict order):
+    equal digests, equal functions. About 30 ms for a ResNet18."""
+    digest = hashlib.sha256()
+    for name, tensor in module.state_dict().items():
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    return digest.hexdigest()
+
+
+def shared_inference_encoder(encoder: ImageEncoder,
+                             image_shape: tuple[int, int, int] = (60, 60, 3)) -> tuple[InferenceFn, str]:
+    """:func:`inference_encoder` made once per process for the same weights: every checkpoint of
+    a study shares its frozen encoder, and tracing and freezing it costs about 0.5 s, so an
+    evaluation worker that loads one checkpoint after another reuses the function already built
+    (the same graph: the same features, bit for bit). The last :data:`_FROZEN_KEEP` are kept; an
+    eager fallback is the caller's own module and is not kept."""
+    key = (weights_digest(encoder), tuple(image_shape))
+    if key in _FROZEN:
+        return _FROZEN[key]
+    fast, name = inference_encoder(encoder, image_shape)
+    if name == "eager":
+        return fast, name  # the module itself, not a copy: not shared
+    while len(_FROZEN) >= _FROZEN_KEEP:
+        _FROZEN.pop(next(iter(_FROZEN)))
+    _FROZEN[key] = (fast, name)
+    return fast, name
+
+
 def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     """Hex SHA-256 of a file's bytes."""
     digest = hashlib.sha256()

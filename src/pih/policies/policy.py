@@ -96,10 +96,11 @@ class Policy:
         (:func:`pih.policies.encoders.inference_encoder`, the path that computed the training
         features; checked against eager on a probe batch, eager when unavailable). Equal to
         :meth:`select_actions` to about 1e-6 relative, deterministic, about 1.3x faster on a
-        lockstep batch of 20 to 50 (what evaluation runs)."""
-        from pih.policies.encoders import inference_encoder
+        lockstep batch of 20 to 50 (what evaluation runs). Checkpoints with the same encoder
+        weights share one frozen function per process."""
+        from pih.policies.encoders import shared_inference_encoder
 
-        encoder = inference_encoder(self.module.encoder, self._image_shape())[0] if self.spec.image else None
+        encoder = shared_inference_encoder(self.module.encoder, self._image_shape())[0] if self.spec.image else None
         net = self.module.net
 
         def act(obs: Mapping[str, np.ndarray]) -> np.ndarray:
