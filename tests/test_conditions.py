@@ -87,7 +87,8 @@ def test_unknown_name_lists_the_valid_ones() -> None:
     ["collect", "--episodes", "2", "--workers", "1", "--no-progress", "--conditions", "foggy"],
     ["eval", "--expert", "--episodes", "1", "--no-progress", "--conditions", "foggy"],
     ["reproduce", "--preset", "smoke", "--no-progress", "--conditions", "foggy"],
-], ids=["collect", "eval", "reproduce"])
+    ["train", "--data", "demos.hdf5", "--out", "run", "--quiet", "--conditions", "foggy"],
+], ids=["collect", "eval", "reproduce", "train"])
 def test_cli_unknown_conditions_is_one_line_exit_2(argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                    capsys: pytest.CaptureFixture) -> None:
     monkeypatch.chdir(tmp_path)
@@ -154,3 +155,68 @@ def test_only_a_randomised_look_gets_its_own_pretraining() -> None:
         own = name in ("visual", "real")
         assert (graph.tasks["pretrain"].params.get("conditions") == name) == own, name
         assert (graph.keys()["pretrain"] != ideal["pretrain"]) == own, name
+
+
+@pytest.fixture(scope="module")
+def noise_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Five expert demos collected under ``noise`` (3/1/1 demos in the splits)."""
+    out = tmp_path_factory.mktemp("noise") / "demos.hdf5"
+    assert main(["collect", "--episodes", "5", "--out", str(out), "--workers", "1", "--no-progress",
+                 "--conditions", "noise", "--noise", "0"]) == 0
+    return out
+
+
+def _train_argv(data: Path, out: Path, *extra: str) -> list[str]:
+    return ["train", "--data", str(data), "--out", str(out), "--controller", "resnet+ft", "--encoder-weights", "random",
+            "--epochs", "1", "--quiet", *extra]
+
+
+def test_train_under_the_data_s_set_records_it(noise_demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    assert main(_train_argv(noise_demos, out, "--conditions", "noise")) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert EnvConfig.from_dict(config["env_config"]) == env_config_for("noise")
+
+
+@pytest.mark.parametrize("name", ["ideal", "tilt"])
+def test_train_refuses_data_of_another_set_in_one_line(name: str, noise_demos: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    status = main(_train_argv(noise_demos, out, "--conditions", name))
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert f"collected under conditions 'noise', not {name!r}" in err and not out.exists()
+
+
+def test_train_refuses_data_whose_realism_is_not_its_label() -> None:
+    """A file labelled ``noise`` whose sensor chain is not today's ``noise`` (an older definition)."""
+    from pih.envs.conditions import check_collected_under
+
+    older = dataclasses.replace(env_config_for("noise"), ft_realism=FTRealism(cutoff_hz=5.0))
+    with pytest.raises(PihError, match="differs from the set's definition"):
+        check_collected_under(older, "noise", "old.hdf5")
+    check_collected_under(env_config_for("noise"), "noise", "new.hdf5")
+
+
+@pytest.mark.parametrize("name", sorted(CONDITIONS))
+def test_train_s_sim_encoder_is_the_one_the_study_of_the_set_builds(name: str, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--encoder-weights sim`` on data of a set: pre-trained on that set's images where it
+    randomises the look (the study's ``pretrain`` task renders the same env), else the ideal one."""
+    from pih.policies import pretrain
+    from pih.study.tasks import pretrain_conditions
+    from pih.train import run_encoder_weights
+
+    asked = []
+    weights = tmp_path / "w.safetensors"
+    weights.write_bytes(b"stand-in")
+
+    def fake(seed: int = 0, progress: bool = True, config=None, *, force: bool = False, env_config=None) -> Path:
+        asked.append(env_config)
+        return weights
+    monkeypatch.setattr(pretrain, "ensure_sim_encoder", fake)
+    run_encoder_weights("sim", env_config_for(name).to_dict(), progress=False)
+    study = pretrain_conditions(resolve("quick", conditions=name))
+    expected = env_config_for(name) if study else None
+    assert asked == [expected]
+    assert (expected is not None) == (name in ("visual", "real"))

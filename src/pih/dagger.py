@@ -323,9 +323,13 @@ def _extend_features(tc: Any, demos_path: Path, progress: bool) -> None:
 
     if tc.finetune or not get_controller(tc.controller).image:
         return
-    from pih.policies.encoders import resolve_encoder_weights
+    from pih.data.demos import open_demos
+    from pih.train import run_encoder_weights
 
-    extended_image_features(demos_path, tc.data, resolve_encoder_weights(tc.encoder_weights, progress), progress=progress)
+    with open_demos(demos_path) as demos:
+        env_config = demos.attrs["env_config"]
+    weights = run_encoder_weights(tc.encoder_weights, env_config, progress)
+    extended_image_features(demos_path, tc.data, weights, progress=progress)
 
 
 def _counts(outcomes: Sequence[str]) -> dict[str, int]:

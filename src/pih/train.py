@@ -46,7 +46,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -730,6 +730,17 @@ def _label(cfg: TrainConfig) -> str:
     return f"K={cfg.horizon}" + (f" H={cfg.chunk}" if cfg.chunk > 1 else "")
 
 
+def run_encoder_weights(spec: str, env_config: Mapping[str, Any], progress: bool = True) -> EncoderWeights:
+    """The encoder weights a run on data of ``env_config`` (``EnvConfig.to_dict()``, as the file
+    stores it) uses for ``--encoder-weights spec``: ``sim`` is pre-trained on the images of the
+    data's condition set when that set randomises the look (``visual``, ``real``), the encoder a
+    study under that set builds (:func:`pih.envs.conditions.pretext_env_config`); everything
+    else as :func:`pih.policies.encoders.resolve_encoder_weights` resolves it."""
+    from pih.envs.conditions import pretext_env_config
+
+    return resolve_encoder_weights(spec, progress, pretext_env_config(str(env_config.get("conditions", "ideal"))))
+
+
 def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None = None) -> Path:
     """Train ``cfg.controller`` on ``cfg.data`` and write the run folder ``cfg.out`` (returned).
 
@@ -746,7 +757,7 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
     dataset = feats.read_dataset(cfg.data, array_keys(spec, cfg))
     env_config = dataset.env_config
     eef_net, eef_record = _load_eef(cfg, env_config)
-    weights = resolve_encoder_weights(cfg.encoder_weights, progress) if spec.image else None
+    weights = run_encoder_weights(cfg.encoder_weights, env_config, progress) if spec.image else None
     fingerprint = feats.dataset_fingerprint(cfg.data)
     header = _run_header(cfg, spec, fingerprint, weights, eef_record, env_config)
     resuming = cfg.resume and (cfg.out / CONFIG_FILE).is_file()

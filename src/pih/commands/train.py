@@ -28,6 +28,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Train a behavioural-cloning controller on a pih demonstration file.")
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     add_training_options(p)
+    p.add_argument("--conditions", default=None, metavar="NAME",
+                   help="testbed conditions (pih.envs.conditions) the data must have been collected under; the run "
+                        "inherits its data's set whether given or not (recorded in config.json's env_config), and "
+                        "under a set that randomises the look (visual, real) --encoder-weights sim is the encoder "
+                        "pre-trained on that set's images, as in `pih reproduce --conditions` (default: the data's)")
     p.add_argument("--finetune", action="store_true", help="train the image encoder end to end (CUDA when available)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="replace an existing run in --out")
@@ -129,12 +134,25 @@ def feature_threads(args: argparse.Namespace) -> int | None:
     return None if args.threads is not None else available_cores()
 
 
+def check_data_conditions(data: Path, name: str) -> None:
+    """:class:`PihError` unless the demonstration file ``data`` was collected under the set ``name``."""
+    from pih.data.demos import open_demos
+    from pih.envs.conditions import check_collected_under, get_conditions
+
+    get_conditions(name)  # an unknown name first, whatever the data
+    with open_demos(data) as demos:
+        env_config = demos.env_config
+    check_collected_under(env_config, name, str(data))
+
+
 def run(args: argparse.Namespace) -> int:
     """Train as ``args`` say; print the one-line summary; exit status 0."""
     from pih.io import read_json
     from pih.train import SUMMARY_FILE, train
 
     cfg = config_from_args(args)
+    if args.conditions is not None:
+        check_data_conditions(cfg.data, args.conditions)
     set_threads(args)
     out = train(cfg, progress=not args.quiet, feature_threads=feature_threads(args))
     s = read_json(out / SUMMARY_FILE, what="run summary")

@@ -7,7 +7,10 @@ per episode (``tilt_max_deg``), the grip's compliance (the scene's ``grip_latera
 ``EnvConfig.conditions``, so every artefact that stores its env config (demonstration files,
 checkpoints, evaluation records) says which set produced it. ``pih collect --conditions``,
 ``pih eval --conditions`` and ``pih reproduce --conditions`` take a name from
-:data:`CONDITIONS`; ``pih train`` inherits the set of its data's env config.
+:data:`CONDITIONS`; ``pih train`` inherits the set of its data's env config (its ``--conditions``
+checks that the data was collected under the set named) and, under a set that randomises the
+look, pre-trains its ``sim`` encoder on that set's images, as the study does
+(:func:`pretext_env_config`).
 
 - ``ideal``: today's testbed exactly (``apply`` to a default config gives ``EnvConfig()``).
 - ``noise``: the F/T sensor's signal chain (:class:`pih.sim.ft_realism.FTRealism` defaults).
@@ -129,3 +132,27 @@ def get_conditions(name: str) -> ConditionSet:
 def env_config_for(name: str, base: EnvConfig | None = None) -> EnvConfig:
     """``base`` (default ``EnvConfig()``) under the condition set ``name``."""
     return get_conditions(name).apply(base)
+
+
+def pretext_env_config(name: str) -> EnvConfig | None:
+    """The env the ``sim`` encoder's pretext images are rendered in for work under the set
+    ``name`` (a study's pre-training, ``pih train --encoder-weights sim``): the set's own env when
+    it randomises the look (``visual``, ``real``), else None, the ideal images (the other sets
+    change what the F/T sensor reads or how the peg moves, not what the pretext images show, bar a
+    tilted peg's lean of at most 2 degrees). A name not in :data:`CONDITIONS` gives None."""
+    if name not in CONDITIONS or not CONDITIONS[name].domain_randomization:
+        return None
+    return env_config_for(name)
+
+
+def check_collected_under(env_config: EnvConfig, name: str, what: str) -> None:
+    """:class:`PihError` unless ``env_config`` (of the artefact ``what``) was made under the set
+    ``name``: its recorded name and its realism fields (the set's definition applied to it changes
+    nothing)."""
+    wanted = get_conditions(name)
+    if env_config.conditions != name:
+        raise PihError(f"{what} was collected under conditions {env_config.conditions!r}, not {name!r}; "
+                       f"collect it with `pih collect --conditions {name}` or leave --conditions out")
+    if wanted.apply(env_config) != env_config:
+        raise PihError(f"{what} is labelled {name!r} but its realism differs from the set's definition "
+                       f"(collected with another version of the set?); recollect it with `pih collect --conditions {name}`")

@@ -33,7 +33,7 @@ import hashlib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 import torchvision  # noqa: F401 - see the note on import order below
@@ -41,6 +41,9 @@ from torch import nn
 
 from pih.errors import PihError
 from pih.policies.registry import FEATURE_DIM  # noqa: F401 - re-exported
+
+if TYPE_CHECKING:
+    from pih.envs.peg_in_hole import EnvConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -191,18 +194,20 @@ def imagenet_cache_path() -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
 
 
-def resolve_encoder_weights(spec: str, progress: bool = True) -> EncoderWeights:
+def resolve_encoder_weights(spec: str, progress: bool = True, pretext_env: "EnvConfig | None" = None) -> EncoderWeights:
     """Turn an ``--encoder-weights`` value into :class:`EncoderWeights` (files must exist).
 
     ``sim`` and ``ssl`` may build the project's pre-trained encoder on first use (minutes, cached after).
-    Raises :class:`PihError` with a one-line fix when the weights are not available.
+    ``pretext_env``: the env ``sim``'s pretext images are rendered in (None: the ideal one;
+    :func:`pih.envs.conditions.pretext_env_config`). Raises :class:`PihError` with a one-line fix
+    when the weights are not available.
     """
     if spec == "random":
         return EncoderWeights(spec, f"random-seed{RANDOM_INIT_SEED}")
     if spec == "imagenet":
         return _imagenet_weights()
     if spec == "sim":
-        return _sim_weights(progress)
+        return _sim_weights(progress, pretext_env)
     if spec == "ssl":
         return _ssl_weights(progress)
     path = Path(spec).expanduser()
@@ -223,7 +228,7 @@ def _imagenet_weights() -> EncoderWeights:
     return EncoderWeights("imagenet", f"imagenet1k-v1-{file_sha256(path)[:16]}", path)
 
 
-def _sim_weights(progress: bool) -> EncoderWeights:
+def _sim_weights(progress: bool, pretext_env: "EnvConfig | None" = None) -> EncoderWeights:
     try:
         from pih.policies.pretrain import ensure_sim_encoder
     except ModuleNotFoundError as exc:
@@ -231,7 +236,7 @@ def _sim_weights(progress: bool) -> EncoderWeights:
             raise
         raise PihError("the 'sim' encoder is not available in this version; "
                        "use --encoder-weights imagenet, random or a weights file") from exc
-    path = Path(ensure_sim_encoder(seed=0, progress=progress))
+    path = Path(ensure_sim_encoder(seed=0, progress=progress, env_config=pretext_env))
     return EncoderWeights("sim", f"sim-{file_sha256(path)[:16]}", path)
 
 
