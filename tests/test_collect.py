@@ -67,7 +67,13 @@ def start_collect(out: Path, workers: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "pih.cli", "collect", "--episodes", str(EPISODES), "--seed", "3", "--noise", "0",
            "--workers", str(workers), "--out", str(out), "--no-progress"]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
+
+
+def _default_sigint() -> None:
+    """Ctrl-C as a terminal's job has it: a suite started in the background of a non-interactive
+    shell (``make test &``) runs with SIGINT ignored, which its children would inherit."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def wait_for_shards(proc: subprocess.Popen, folder: Path, count: int) -> None:

@@ -184,7 +184,8 @@ def test_sim_weights_come_from_the_project_pretraining(tmp_path: Path, monkeypat
     path = tmp_path / "sim.safetensors"
     save_file({k: v.clone() for k, v in encoders.random_encoder(9).trunk.state_dict().items()}, str(path))
     calls = []
-    monkeypatch.setattr(pretrain, "ensure_sim_encoder", lambda seed=0, progress=True: calls.append(seed) or path)
+    monkeypatch.setattr(pretrain, "ensure_sim_encoder",
+                        lambda seed=0, progress=True, env_config=None: calls.append((seed, env_config)) or path)
     weights = encoders.resolve_encoder_weights("sim", progress=False)
-    assert calls == [0] and weights.path == path and weights.weights_id.startswith("sim-")
+    assert calls == [(0, None)] and weights.path == path and weights.weights_id.startswith("sim-")
     assert torch.equal(weights.build().trunk.conv1.weight, encoders.random_encoder(9).trunk.conv1.weight)
