@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol, Sequence, Un
 import numpy as np
 
 from pih.envs.outcomes import OUTCOMES
+from pih.envs.pool import PROCESS_POOL
 from pih.errors import PihError
 from pih.threads import SMALL_NETWORK_THREADS, limit_threads  # noqa: F401  (limit_threads: re-exported)
 
@@ -337,21 +338,6 @@ def _render_mode(video: bool) -> str | None:
     return "rgb_array" if video else None
 
 
-def _take_envs(env_config: EnvConfig, keys: Sequence[str], video: bool, n: int) -> list[Any]:
-    """``n`` envs for a chunk from this process's :data:`pih.envs.pool.PROCESS_POOL` (built
-    envs of the same configuration are reused; a reset decides an episode by its seed alone)."""
-    from pih.envs.pool import PROCESS_POOL
-
-    config = _env_config_for(env_config, keys, video)
-    return PROCESS_POOL.take(config, _render_mode(video), n, lambda: make_env(env_config, keys, video))
-
-
-def _give_envs(env_config: EnvConfig, keys: Sequence[str], video: bool, envs: list[Any]) -> None:
-    from pih.envs.pool import PROCESS_POOL
-
-    PROCESS_POOL.give(_env_config_for(env_config, keys, video), _render_mode(video), envs)
-
-
 def check_compatible(trained: EnvConfig, target: EnvConfig, keys: Sequence[str], what: str) -> None:
     """Raise :class:`PihError` when ``target``'s observation spaces differ from ``trained``'s for ``keys``."""
     from pih.envs.peg_in_hole import PegInHoleEnv
@@ -565,7 +551,8 @@ def run_chunk(
     come from, and go back to, this process's :mod:`pih.envs.pool` (about 30 ms each to build).
     """
     video = video_dir is not None
-    envs = _take_envs(env_config, policy.keys, video, len(episodes))
+    config, mode = _env_config_for(env_config, policy.keys, video), _render_mode(video)
+    envs = PROCESS_POOL.take(config, mode, len(episodes), lambda: make_env(env_config, policy.keys, video))
     try:
         slots = [_start(env, ep, settings, policy, video) for env, ep in zip(envs, episodes)]
         while running := [s for s in slots if not s.done]:
@@ -579,7 +566,7 @@ def run_chunk(
         for env in envs:  # a chunk that failed half-way gives nothing back
             env.close()
         raise
-    _give_envs(env_config, policy.keys, video, envs)
+    PROCESS_POOL.give(config, mode, envs)
     return records
 
 

@@ -74,10 +74,11 @@ _READ: dict[tuple, Dataset] = {}
 
 def _file_identity(path: Path) -> tuple | None:
     try:
-        st = path.resolve().stat()
+        resolved = path.resolve()
+        st = resolved.stat()
     except OSError:
         return None  # open_demos says what is wrong
-    return (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    return (str(resolved), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 def _copy_dataset(dataset: Dataset) -> Dataset:

@@ -245,11 +245,9 @@ def pretrain_conditions(s: StudySettings) -> dict:
     do; otherwise nothing (the ideal encoder, shared, keys unchanged: the other sets change what
     the F/T sensor reads or how the peg moves, not what the pretext images show, bar a tilted
     peg's lean of at most 2 degrees)."""
-    from pih.envs.conditions import get_conditions
+    from pih.envs.conditions import pretext_env_config
 
-    if s.conditions == "ideal" or not get_conditions(s.conditions).domain_randomization:
-        return {}
-    return conditions_params(s)
+    return conditions_params(s) if pretext_env_config(s.conditions) is not None else {}
 
 
 def build_graph(s: StudySettings, selection: Sequence[str] | None = None,
