@@ -101,6 +101,30 @@ def test_read_dataset_is_remembered_for_the_file_as_it_is_on_disk(demos: Path, t
     assert changed[0, 0] == reference["actions"][0, 0] + np.float32(1.0)
 
 
+def test_read_dataset_opens_the_file_again_only_for_keys_not_read_yet(demos: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Controllers ask for different keys of one file: each key is read (and the file validated)
+    once per process, and every answer equals a fresh read of exactly the keys asked for."""
+    path = tmp_path / "demos.hdf5"
+    shutil.copyfile(demos, path)
+    opened: list[int] = []
+    real_open = features.open_demos
+    monkeypatch.setattr(features, "open_demos", lambda p: opened.append(1) or real_open(p))
+    asks = (["ee", "actions"], ["ft", "actions"], ["actions", "ee"], ["ft", "ee", "actions"])
+    for keys in asks:
+        dataset = features.read_dataset(path, keys)
+        for name, split in dataset.splits.items():
+            reference = load_split(path, name, keys)
+            assert list(split.arrays) == list(keys) and split.demos == reference.demos
+            for key in keys:
+                np.testing.assert_array_equal(split[key], reference[key])
+    assert len(opened) == 2, "ee and actions once, then ft once"
+    with pytest.raises(PihError):
+        features.read_dataset(path, ["no_such_key"])
+    np.testing.assert_array_equal(features.read_dataset(path, ["ft"]).splits["test"]["ft"],
+                                  load_split(path, "test", ["ft"])["ft"])
+
+
 def test_checkpoints_with_one_encoder_share_its_frozen_function() -> None:
     """The frozen oneDNN encoder is built once per process for the same weights (an evaluation
     worker loads one checkpoint after another) and gives the features a fresh one gives."""

@@ -125,6 +125,34 @@ def test_tiny_batch_overfits(demos: Path) -> None:
     assert train_mod.evaluate(net, data, 1, None) < 1e-3 * first
 
 
+def test_validation_losses_are_the_mean_per_sample_losses_of_every_row(demos: Path, eef: Path) -> None:
+    """The K-step and 1-step valid losses come from one forward pass per batch: each is the mean
+    over every row of the split of its own window's loss, whatever the batch size."""
+    from pih.policies.controllers import build_net
+    from pih.policies.losses import predicted_window
+    from pih.policies.registry import get_controller
+
+    split = load_split(demos, "valid", ["ft", "ee", "actions"])
+    n = len(split["actions"])
+    g = torch.Generator().manual_seed(1)
+    lengths = torch.from_numpy(np.diff(split.starts))
+    data = train_mod.SplitTensors(torch.randn(n, 512, generator=g), torch.from_numpy(split["ft"]),
+                                  torch.from_numpy(split["ee"]), torch.from_numpy(split["actions"]),
+                                  *windows(lengths, 3))
+    net = build_net(get_controller("resnet+ee+ft-feat"), seed=0)
+    net.fit_normalizers({"image": data.x, "ft": data.ft, "ee": data.ee, "action": data.actions})
+    rollout = train_mod.as_rollout_model(Policy.load(eef).module.net)
+    with torch.no_grad():
+        prediction = net(data.x, data.ft, data.ee)
+        want = [float(per_sample_loss(predicted_window(prediction, data.ee, k, rollout if k > 1 else None),
+                                      data.actions[data.index[:, :k]], data.mask[:, :k]).mean()) for k in (3, 1)]
+    for batch in (7, n):
+        got = train_mod.evaluate_windows(net, data, 3, rollout, batch=batch)
+        assert got == pytest.approx(tuple(want), rel=1e-5)
+    assert train_mod.evaluate(net, data, 1, None, batch=7) == pytest.approx(want[1], rel=1e-5)
+    assert want[0] != pytest.approx(want[1], rel=1e-3), "the two windows differ"
+
+
 def test_same_seed_same_weights_other_seed_other_weights(demos: Path, tmp_path: Path) -> None:
     a = _weights(train(_cfg(demos, tmp_path / "a", "resnet+ft"), progress=False))
     b = _weights(train(_cfg(demos, tmp_path / "b", "resnet+ft"), progress=False))

@@ -299,14 +299,20 @@ ImageAugment = Callable[[torch.Tensor], torch.Tensor]
 """A training batch's images (B, H, W, 3) uint8 -> augmented images of the same shape."""
 
 
-def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
+def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor | slice, horizon: int,
                eef: RolloutModel | None, augment: ImageAugment | None = None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` over a window of ``horizon`` steps: eq. 2
-    (one predicted action rolled out by ``eef``), or a chunked head's first ``horizon`` actions;
-    ``augment`` (training only) applied to the rows' images."""
+    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` (indices, or a slice) over a window of
+    ``horizon`` steps: eq. 2 (one predicted action rolled out by ``eef``), or a chunked head's
+    first ``horizon`` actions; ``augment`` (training only) applied to the rows' images."""
     pick = lambda t: None if t is None else t[rows]  # noqa: E731
     x = pick(split.x)
     prediction = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
+    return _window_loss(prediction, split, rows, horizon, eef)
+
+
+def _window_loss(prediction: torch.Tensor, split: SplitTensors, rows: torch.Tensor | slice, horizon: int,
+                 eef: RolloutModel | None) -> torch.Tensor:
+    """Per-sample loss (B,) mm^2 of the model's ``prediction`` for ``rows`` of ``split``."""
     index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
     ee = split.ee[rows] if horizon > 1 and prediction.dim() == 2 else None
     return per_sample_loss(predicted_window(prediction, ee, horizon, eef), split.actions[index], mask)
@@ -315,15 +321,25 @@ def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizo
 def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,
              batch: int = _EVAL_BATCH) -> float:
     """Mean per-sample loss (mm^2) over a whole split, in eval mode without gradients."""
+    return evaluate_windows(model, split, horizon, eef, batch)[0]
+
+
+def evaluate_windows(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,
+                     batch: int = _EVAL_BATCH) -> tuple[float, float]:
+    """Mean per-sample loss (mm^2) over a whole split under the ``horizon``-step window and under
+    the 1-step window, from one forward pass per batch (eval mode, no gradients): the same
+    numbers as two :func:`evaluate` calls, the network run once."""
     was_training = model.training
     model.eval()
-    total = 0.0
+    total, one_step = 0.0, 0.0
     with torch.no_grad():
         for start in range(0, len(split), batch):
-            rows = torch.arange(start, min(start + batch, len(split)), device=split.actions.device)
-            total += float(batch_loss(model, split, rows, horizon, eef).sum())
+            rows = slice(start, min(start + batch, len(split)))
+            prediction = model(*(None if t is None else t[rows] for t in (split.x, split.ft, split.ee)))
+            total += float(_window_loss(prediction, split, rows, horizon, eef).sum())
+            one_step = total if horizon == 1 else one_step + float(_window_loss(prediction, split, rows, 1, None).sum())
     model.train(was_training)
-    return total / len(split)
+    return total / len(split), one_step / len(split)
 
 
 def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split: SplitTensors, cfg: TrainConfig,
@@ -632,8 +648,7 @@ def _epoch(run: _Run, loop: LoopState, best: dict[str, torch.Tensor]) -> dict[st
     train = epoch_train_split(run.data, run.generator)
     train_loss = train_epoch(run.model, run.optimizer, train, run.cfg, run.eef, run.generator, run.augment)
     valid = run.data.splits["valid"]
-    valid_loss = evaluate(run.model, valid, run.cfg.window, run.eef)
-    valid_1step = valid_loss if run.cfg.window == 1 else evaluate(run.model, valid, 1, None)
+    valid_loss, valid_1step = evaluate_windows(run.model, valid, run.cfg.window, run.eef)
     score = valid_1step if run.cfg.select == "one_step" else valid_loss
     loop.epoch += 1
     loop.history.append({"epoch": loop.epoch, "lr": run.optimizer.param_groups[0]["lr"],
@@ -680,8 +695,8 @@ def _test_losses(run: _Run, module: PolicyModule) -> dict[str, float]:
     split = run.data.splits["test"].to(torch.device("cpu"))
     model = module if run.finetune else module.net
     eef = as_rollout_model(run.eef_net.cpu() if run.eef_net is not None else None)
-    return {"test_loss": evaluate(model, split, run.cfg.window, eef),
-            "test_loss_1step": evaluate(model, split, 1, None)}
+    test_loss, test_1step = evaluate_windows(model, split, run.cfg.window, eef)
+    return {"test_loss": test_loss, "test_loss_1step": test_1step}
 
 
 def model_metadata(spec: ControllerSpec, cfg: TrainConfig, fingerprint: str) -> dict[str, str]:

@@ -22,7 +22,7 @@ import copy
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -51,25 +51,34 @@ def read_dataset(path: Path, keys: Sequence[str]) -> Dataset:
     """Open (and validate) the file once and read arrays ``keys`` of the train, valid and test
     splits, each concatenated over its demos in mask order. :class:`PihError` on an empty split.
 
-    Without images the result is remembered for the file as it is on disk (path, inode, size and
-    modification time in ns): a study's worker trains one network after another on the same file,
-    and validating and reading its 1000 demos costs about 2 s each time. Every call gets its own
-    copies of the arrays."""
+    Without images the arrays are remembered per key for the file as it is on disk (path, inode,
+    size and modification time in ns): a study's worker trains one network after another on the
+    same file, each controller asking for its own keys, and validating and reading its 1000 demos
+    costs about 1.6 s each time; a later call opens the file only for keys not read yet. Every
+    call gets its own copies of the arrays."""
     path = Path(path)
     identity = _file_identity(path) if "image" not in keys else None
-    key = None if identity is None else (identity, tuple(keys))
-    if key is None or key not in _READ:
+    if identity is None:
         with open_demos(path) as demos:
-            dataset = Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, keys) for split in SPLITS})
-        if key is None:
-            return dataset
+            return Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, keys) for split in SPLITS})
+    if _READ.get("identity") != identity:
         _READ.clear()  # one file's arrays at a time
-        _READ[key] = dataset
-    return _copy_dataset(_READ[key])
+    missing = [k for k in keys if k not in _READ.get("keys", ())]
+    if missing or not _READ:
+        with open_demos(path) as demos:
+            read = Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, missing) for split in SPLITS})
+        if _READ:
+            for name, split in read.splits.items():
+                _READ["dataset"].splits[name].arrays.update(split.arrays)
+        else:
+            _READ.update(identity=identity, dataset=read, keys=set())
+        _READ["keys"].update(missing)
+    return _copy_dataset(_READ["dataset"], keys)
 
 
-_READ: dict[tuple, Dataset] = {}
-"""The last image-free :func:`read_dataset` of this process, by (file identity, keys)."""
+_READ: dict[str, Any] = {}
+"""The image-free arrays :func:`read_dataset` has read in this process from one file:
+``identity`` (the file as it is on disk), ``dataset`` (every key read so far) and ``keys``."""
 
 
 def _file_identity(path: Path) -> tuple | None:
@@ -81,8 +90,8 @@ def _file_identity(path: Path) -> tuple | None:
     return (str(resolved), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
-def _copy_dataset(dataset: Dataset) -> Dataset:
-    splits = {name: dataclasses.replace(split, arrays={k: v.copy() for k, v in split.arrays.items()},
+def _copy_dataset(dataset: Dataset, keys: Sequence[str]) -> Dataset:
+    splits = {name: dataclasses.replace(split, arrays={k: split.arrays[k].copy() for k in keys},
                                         episode=split.episode.copy(), step=split.step.copy(),
                                         starts=split.starts.copy(), demos=list(split.demos))
               for name, split in dataset.splits.items()}
