@@ -76,6 +76,10 @@ def test_onnx_runtime_matches_pytorch_on_recorded_observations(loaded: dict, rec
         single = onnx_policy.select_action(row)
         assert single.shape == (3,) and single.dtype == np.float32
         np.testing.assert_allclose(single, policy.select_action(row), rtol=0, atol=TOLERANCE)
+    loose = {"image": np.asfortranarray(obs["image"][0]), "ft": obs["ft"][0].astype(np.float64).tolist(),
+             "ee": obs["ee"][0].astype(np.float64)}  # Fortran order, a list, float64: converted, same action
+    assert not loose["image"].flags.c_contiguous
+    np.testing.assert_array_equal(onnx_policy.select_action(loose), onnx_policy.select_action({k: v[0] for k, v in obs.items()}))
 
 
 def test_the_graph_is_one_checked_model_with_raw_inputs_and_a_dynamic_batch(trained: dict) -> None:
