@@ -13,9 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-# Import torchvision (and with it triton) at collection time, before any test creates a GL
-# context in this process: triton's LLVM segfaults a process that already holds a Mesa context.
-import torchvision  # noqa: F401
 from safetensors.torch import load_file
 from torchvision.models import resnet18
 

@@ -176,8 +176,10 @@ def test_no_working_backend_gives_a_one_line_error_naming_the_package(setup: str
     assert package in line and ("install" in line or "unset" in line)
 
 
-def test_torchvision_can_be_imported_after_rendering() -> None:
-    """triton's LLVM used to segfault a process that already held a Mesa context."""
+def test_torchvision_and_deterministic_mode_work_after_rendering() -> None:
+    """triton's LLVM used to segfault a process that already held a Mesa context; importing
+    torchvision and switching torch's deterministic mode (pre-training does, in a process that
+    may have rendered) both import it."""
     result = _run(
         """
         import pih, gymnasium as gym
@@ -185,6 +187,11 @@ def test_torchvision_can_be_imported_after_rendering() -> None:
         obs, _ = env.reset(seed=0)
         assert obs["image"].std() > 0
         import torchvision  # imports triton
+        import torch
+        torch.use_deterministic_algorithms(True)  # imports torch._inductor
+        torch.use_deterministic_algorithms(False)
+        obs, _ = env.reset(seed=1)
+        assert obs["image"].std() > 0
         print("ok")
         """
     )

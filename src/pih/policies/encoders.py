@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 import torch
-import torchvision  # noqa: F401 - see the note on import order below
+import torchvision
 from torch import nn
 
 from pih.errors import PihError

@@ -30,9 +30,8 @@ pose, and the peg is never placed inside the platform's material.
 
 Rendering runs in a short-lived child process (``python -c``, so nothing is forked after a GL
 context exists and an unguarded calling script is not re-run), which creates its own env and
-camera. The calling process never holds a GL context because of pretraining: once a process has
-a Mesa (llvmpipe) context, importing triton (``import torchvision``, ``torch.compile`` and
-``torch.use_deterministic_algorithms`` all do) segfaults it.
+camera: the calling process never holds a GL context because of pretraining, so it can still
+fork workers (OpenGL contexts do not survive ``fork``).
 
 Images enter the network exactly as the ``sim`` encoder expects them downstream, with
 torchvision's ImageNet normalisation: ``x / 255``, then ``(x - mean) / std`` per channel with
@@ -326,10 +325,10 @@ def render_isolated(poses: dict[str, tuple[np.ndarray, np.ndarray]], env_config:
                     progress: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """:func:`render_poses` for each named (hole_xy, offset) set, in a fresh child process.
 
-    Why a child: once a process holds a Mesa GL context, importing triton (which
-    ``torch.compile`` and ``torch.use_deterministic_algorithms`` do) segfaults it, and OpenGL
-    contexts do not survive ``fork``. Rendering in a short-lived ``python -c`` process (not
-    multiprocessing, so an unguarded calling script is not re-run) keeps the caller free of GL.
+    Why a child: OpenGL contexts do not survive ``fork``, and a caller that pre-trains and then
+    forks workers (a data loader, a process pool) must not hold one. Rendering in a short-lived
+    ``python -c`` process (not multiprocessing, so an unguarded calling script is not re-run)
+    keeps the caller free of GL.
     """
     import os
     import subprocess
@@ -407,24 +406,19 @@ def normalise_images(batch: torch.Tensor) -> torch.Tensor:
 
 @contextlib.contextmanager
 def _deterministic(seed: int) -> Iterator[None]:
-    """Seed torch's global RNG and force deterministic kernels, restoring both afterwards.
-
-    ``torch.use_deterministic_algorithms`` imports ``torch._inductor`` and with it triton, whose
-    bundled LLVM segfaults a process that has created a Mesa (llvmpipe) GL context. The same
-    switch is set here at the C level, where nothing is imported; inductor's flag only matters
-    for ``torch.compile``, which pretraining does not use.
-    """
+    """Seed torch's global RNG and force deterministic kernels
+    (``torch.use_deterministic_algorithms``, oneDNN's deterministic mode), restoring both afterwards."""
     import torch
 
     previous = (torch.are_deterministic_algorithms_enabled(), torch.backends.mkldnn.deterministic)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        torch._C._set_deterministic_algorithms(True)
+        torch.use_deterministic_algorithms(True)
         torch.backends.mkldnn.deterministic = True
         try:
             yield
         finally:
-            torch._C._set_deterministic_algorithms(previous[0])
+            torch.use_deterministic_algorithms(previous[0])
             torch.backends.mkldnn.deterministic = previous[1]
 
 
