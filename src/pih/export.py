@@ -268,9 +268,6 @@ class OnnxPolicy:
         if set(self.keys) != set(self.spec.keys):
             raise PihError(f"{self.path}: graph inputs {list(self.keys)} differ from the controller's keys {list(self.spec.keys)}")
         self._image_shape = _image_shape(self.env_config)
-        self._shapes = {k: self._image_shape if k == "image" else (LOW_DIM_KEYS[k],) for k in self.keys}
-        """One observation's shape per graph input."""
-        self._outputs = [self._session.get_outputs()[0].name]
         self.chunking: ChunkSpec = _read_chunking(self.metadata, self._session, self.path)
         """The head's chunk and its execution (metadata ``chunking``; absent: a chunk of 1)."""
         self.precision: str = str(self.metadata.get("precision", "fp32"))
@@ -287,18 +284,9 @@ class OnnxPolicy:
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Action (3,) float32, metres, for one observation dict (``image``, ``ft``, ``ee``);
-        a chunked head's chunk (H, 3). The control loop's call: arrays already of the right
-        dtype and layout go to ONNX Runtime as views (about 20 us of Python per call otherwise)."""
+        a chunked head's chunk (H, 3)."""
         self._require(obs)
-        feed = {}
-        for key in self.keys:
-            arr = obs[key]
-            if type(arr) is not np.ndarray or arr.dtype != DTYPES[key] or not arr.flags.c_contiguous:
-                arr = np.ascontiguousarray(arr, dtype=DTYPES[key])
-            if arr.shape != self._shapes[key]:
-                raise ValueError(f"observation {key} has shape {arr.shape}, expected {self._shapes[key]}")
-            feed[key] = arr[None]
-        return self._session.run(self._outputs, feed)[0][0]
+        return self._run({k: np.asarray(obs[k])[None] for k in self.keys}, 1)[0]
 
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
@@ -317,11 +305,11 @@ class OnnxPolicy:
         feed = {}
         for key, arr in arrays.items():
             arr = np.ascontiguousarray(arr, dtype=DTYPES[key])
-            want = (batch, *self._shapes[key])
+            want = (batch, *(self._image_shape if key == "image" else (LOW_DIM_KEYS[key],)))
             if arr.shape != want:
                 raise ValueError(f"observation {key} has shape {arr.shape}, expected {want}")
             feed[key] = arr
-        return self._session.run(self._outputs, feed)[0]
+        return self._session.run(None, feed)[0]
 
 
 def _open_session(path: Path, options: Any):

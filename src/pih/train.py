@@ -299,11 +299,11 @@ ImageAugment = Callable[[torch.Tensor], torch.Tensor]
 """A training batch's images (B, H, W, 3) uint8 -> augmented images of the same shape."""
 
 
-def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor | slice, horizon: int,
+def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
                eef: RolloutModel | None, augment: ImageAugment | None = None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` (indices, or a slice) over a window of
-    ``horizon`` steps: eq. 2 (one predicted action rolled out by ``eef``), or a chunked head's
-    first ``horizon`` actions; ``augment`` (training only) applied to the rows' images."""
+    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` over a window of ``horizon`` steps: eq. 2
+    (one predicted action rolled out by ``eef``), or a chunked head's first ``horizon`` actions;
+    ``augment`` (training only) applied to the rows' images."""
     pick = lambda t: None if t is None else t[rows]  # noqa: E731
     x = pick(split.x)
     prediction = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
@@ -337,9 +337,10 @@ def evaluate_windows(model: torch.nn.Module, split: SplitTensors, horizon: int, 
             rows = slice(start, min(start + batch, len(split)))
             prediction = model(*(None if t is None else t[rows] for t in (split.x, split.ft, split.ee)))
             total += float(_window_loss(prediction, split, rows, horizon, eef).sum())
-            one_step = total if horizon == 1 else one_step + float(_window_loss(prediction, split, rows, 1, None).sum())
+            if horizon > 1:
+                one_step += float(_window_loss(prediction, split, rows, 1, None).sum())
     model.train(was_training)
-    return total / len(split), one_step / len(split)
+    return total / len(split), (total if horizon == 1 else one_step) / len(split)
 
 
 def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split: SplitTensors, cfg: TrainConfig,

@@ -59,26 +59,28 @@ def read_dataset(path: Path, keys: Sequence[str]) -> Dataset:
     path = Path(path)
     identity = _file_identity(path) if "image" not in keys else None
     if identity is None:
-        with open_demos(path) as demos:
-            return Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, keys) for split in SPLITS})
+        return _read(path, keys)
     if _READ.get("identity") != identity:
+        dataset = _read(path, keys)
         _READ.clear()  # one file's arrays at a time
-    missing = [k for k in keys if k not in _READ.get("keys", ())]
-    if missing or not _READ:
-        with open_demos(path) as demos:
-            read = Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, missing) for split in SPLITS})
-        if _READ:
-            for name, split in read.splits.items():
+        _READ.update(identity=identity, dataset=dataset)
+    else:
+        known = _READ["dataset"].splits[SPLITS[0]].arrays
+        missing = [k for k in keys if k not in known]
+        if missing:
+            for name, split in _read(path, missing).splits.items():
                 _READ["dataset"].splits[name].arrays.update(split.arrays)
-        else:
-            _READ.update(identity=identity, dataset=read, keys=set())
-        _READ["keys"].update(missing)
     return _copy_dataset(_READ["dataset"], keys)
+
+
+def _read(path: Path, keys: Sequence[str]) -> Dataset:
+    with open_demos(path) as demos:
+        return Dataset(demos.attrs["env_config"], {split: _split_arrays(demos, split, keys) for split in SPLITS})
 
 
 _READ: dict[str, Any] = {}
 """The image-free arrays :func:`read_dataset` has read in this process from one file:
-``identity`` (the file as it is on disk), ``dataset`` (every key read so far) and ``keys``."""
+``identity`` (the file as it is on disk) and ``dataset`` (every key read so far)."""
 
 
 def _file_identity(path: Path) -> tuple | None:
