@@ -304,18 +304,24 @@ def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizo
     """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` over a window of ``horizon`` steps: eq. 2
     (one predicted action rolled out by ``eef``), or a chunked head's first ``horizon`` actions;
     ``augment`` (training only) applied to the rows' images."""
-    pick = lambda t: None if t is None else t[rows]  # noqa: E731
+    pick = lambda t: None if t is None else t.index_select(0, rows)  # noqa: E731 - a row copy, 3x `t[rows]`
     x = pick(split.x)
     prediction = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
     return _window_loss(prediction, split, rows, horizon, eef)
 
 
+def _rows(t: torch.Tensor, rows: torch.Tensor | slice) -> torch.Tensor:
+    """``t[rows]``: a slice's view, or a gathered copy of the rows of a 1-d long ``rows``."""
+    return t[rows] if isinstance(rows, slice) else t.index_select(0, rows)
+
+
 def _window_loss(prediction: torch.Tensor, split: SplitTensors, rows: torch.Tensor | slice, horizon: int,
                  eef: RolloutModel | None) -> torch.Tensor:
     """Per-sample loss (B,) mm^2 of the model's ``prediction`` for ``rows`` of ``split``."""
-    index, mask = split.index[rows, :horizon], split.mask[rows, :horizon]
-    ee = split.ee[rows] if horizon > 1 and prediction.dim() == 2 else None
-    return per_sample_loss(predicted_window(prediction, ee, horizon, eef), split.actions[index], mask)
+    index, mask = _rows(split.index, rows)[:, :horizon], _rows(split.mask, rows)[:, :horizon]
+    ee = _rows(split.ee, rows) if horizon > 1 and prediction.dim() == 2 else None
+    target = split.actions.index_select(0, index.reshape(-1)).view(*index.shape, split.actions.shape[-1])
+    return per_sample_loss(predicted_window(prediction, ee, horizon, eef), target, mask)
 
 
 def evaluate(model: torch.nn.Module, split: SplitTensors, horizon: int, eef: RolloutModel | None,

@@ -34,6 +34,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from pih.policies.concat_linear import concat_linear
 from pih.policies.conditioning import RangeClip, check_conditioning
 from pih.policies.encoders import ImageEncoder
 from pih.policies.registry import (  # noqa: F401 - re-exported: the table lives beside the networks
@@ -125,7 +126,7 @@ class ControllerNet(nn.Module):
         if self.feature_mlp is not None:
             low = torch.cat([inputs[k] for k in self.spec.features], dim=-1)
             parts.append(self.feature_mlp(low))
-        out = self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
+        out = self.head[1:](concat_linear(parts, self.head[0]))
         if self.chunk > 1:  # (B, H * 3) -> (B, H, 3): a_t .. a_{t+H-1}
             out = out.reshape(*out.shape[:-1], self.chunk, ACTION_DIM)
         return self.norms["action"].inverse(out)
