@@ -197,3 +197,37 @@ def test_torchvision_and_deterministic_mode_work_after_rendering() -> None:
     )
     assert result.returncode == 0, result.stderr[-500:]
     assert result.stdout.strip().endswith("ok")
+
+
+_FRAMES = """
+    import os, sys, numpy as np
+    import pih, gymnasium as gym
+    env = gym.make("pih/PegInHole-v0", render_mode="rgb_array")
+    frames = []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(4):
+            frames.append(obs["image"])
+            obs, *_ = env.step(np.array([0.001, -0.001, -0.002]))
+        frames.append(env.render()[::7, ::7])
+    print(os.environ.get("LP_NUM_THREADS"), flush=True)
+    np.save(sys.argv[1], np.concatenate([f.ravel() for f in frames]))
+"""
+
+
+def test_llvmpipe_renders_in_the_calling_thread_unless_told_and_the_pixels_do_not_change(tmp_path) -> None:
+    """pih sets ``LP_NUM_THREADS=0`` (faster for 60x60 frames) only where the user set nothing,
+    and the wrist and outside frames are the same whatever the raster thread count."""
+    outs = {}
+    for setting in (None, "2", "1"):
+        environ = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")}
+        if setting is not None:
+            environ["LP_NUM_THREADS"] = setting
+        out = tmp_path / f"{setting}.npy"
+        result = subprocess.run([sys.executable, "-c", textwrap.dedent(_FRAMES), str(out)], env=environ,
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr[-500:]
+        assert result.stdout.split()[0] == (setting or "0")
+        outs[setting] = np.load(out)
+    assert outs[None].std() > 0
+    assert np.array_equal(outs[None], outs["2"]) and np.array_equal(outs[None], outs["1"])

@@ -26,7 +26,7 @@ START_METHOD = "spawn"
 """Worker start method: OpenGL contexts do not survive ``fork``."""
 SINGLE_THREAD_ENV = {
     "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1",
-    "LP_NUM_THREADS": "1",  # Mesa llvmpipe: a 60x60 frame gains nothing from raster threads
+    "LP_NUM_THREADS": "0",  # Mesa llvmpipe rasterises in the worker's thread (pih.sim.gl.RASTER_THREADS)
 }
 """Environment of worker processes: one thread each, the pool provides the parallelism."""
 

@@ -7,7 +7,8 @@ with ``PYOPENGL_PLATFORM`` when both are set); otherwise the user's ``PYOPENGL_P
 osmesa), else EGL (Mesa's software rasteriser on a CPU-only machine) when ``libEGL`` is found,
 else OSMesa. When the chosen backend cannot work, rendering is disabled for this process
 (``MUJOCO_GL=disable``) so physics still runs, and :data:`PROBLEM` says why; creating a camera
-then raises :class:`pih.errors.RenderingUnavailable` with that message.
+then raises :class:`pih.errors.RenderingUnavailable` with that message. With a software
+backend it also sets llvmpipe's raster threads (:data:`RASTER_THREADS`) unless the user did.
 """
 
 from __future__ import annotations
@@ -22,6 +23,13 @@ PACKAGES = {
 _LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}
 _ONSCREEN = ("glfw", "glx", "enable", "enabled", "on", "true", "1")
 _DISABLED = ("disable", "disabled", "off", "false", "0")
+
+RASTER_THREADS = "0"
+"""Mesa llvmpipe's raster threads (``LP_NUM_THREADS``) unless the user set it: 0 rasterises in
+the rendering thread itself. A 60x60 wrist frame is one of llvmpipe's 64x64 tiles, so a raster
+thread only adds a hand-off: 1.0 to 1.2 ms a frame against 1.4 to 1.7 ms with llvmpipe's default
+(a thread per core) on the 2-core VM, 1.9 against 2.3 ms for a 240x240 video frame; the pixels
+are the same (``tests/test_render.py``)."""
 
 PROBLEM: str | None = None
 """Why rendering cannot work in this process, or None."""
@@ -63,5 +71,6 @@ def choose_backend() -> str:
     os.environ["MUJOCO_GL"] = backend
     if backend in _LIBRARIES:
         os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+        os.environ.setdefault("LP_NUM_THREADS", RASTER_THREADS)
     BACKEND = backend
     return backend
