@@ -4,7 +4,8 @@ A controller's head reads ``f^I ++ MLP(ee, ft)`` (:mod:`pih.policies.controllers
 frozen image features beside 60 columns from the trained feature MLP. Autograd's ``linear`` of
 the concatenation computes the gradient of the whole (B, 572) input, then the concatenation's
 backward throws the 512 image columns away: a (B, 256) x (256, 572) product of which 90 % is
-never used, a ninth of a ``-feat`` controller's training step on this machine.
+never used, about 0.45 ms of a ``-feat`` controller's 3.5 ms training step at batch 256 on the
+2-core VM.
 
 :func:`concat_linear` does the same forward (``F.linear`` of ``torch.cat(parts)``, the same call
 and so the same numbers) and in the backward computes each part's input gradient from its own
@@ -13,9 +14,9 @@ products autograd's ``addmm`` backward computes. Where every part or no part nee
 (fine-tuning the encoder; inference; ONNX export and tracing, which never see the custom
 function) it is plain ``F.linear`` of the concatenation.
 
-Bit-for-bit: the weight, bias and needed input gradients equal autograd's on this machine's MKL
-(``tests/test_controllers.py`` checks them against autograd's on the head's shapes; a trained
-run is compared whole in ``tests/test_train.py``).
+Bit-for-bit: the output and the weight, bias and needed input gradients equal autograd's with
+this torch's MKL (``tests/test_concat_linear.py`` compares them on the head's shapes and a whole
+``-feat`` controller's gradients), so training gives the same weights as before the layer existed.
 """
 
 from __future__ import annotations
