@@ -210,15 +210,18 @@ _FRAMES = """
             frames.append(obs["image"])
             obs, *_ = env.step(np.array([0.001, -0.001, -0.002]))
         frames.append(env.render()[::7, ::7])
-    print(os.environ.get("LP_NUM_THREADS"), flush=True)
+    task_dir = "/proc/self/task"  # Linux: one entry per thread, its name in comm
+    tasks = [open(f"{task_dir}/{t}/comm").read().strip() for t in (os.listdir(task_dir) if os.path.isdir(task_dir) else [])]
+    print(os.environ.get("LP_NUM_THREADS"), sum(name.startswith("llvmpipe") for name in tasks), flush=True)
     np.save(sys.argv[1], np.concatenate([f.ravel() for f in frames]))
 """
 
 
 def test_llvmpipe_renders_in_the_calling_thread_unless_told_and_the_pixels_do_not_change(tmp_path) -> None:
     """pih sets ``LP_NUM_THREADS=0`` (faster for 60x60 frames) only where the user set nothing,
-    and the wrist and outside frames are the same whatever the raster thread count."""
-    outs = {}
+    Mesa then starts no raster thread (and the user's count where one was set), and the wrist and
+    outside frames are the same whatever the raster thread count."""
+    outs, raster = {}, {}
     for setting in (None, "2", "1"):
         environ = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")}
         if setting is not None:
@@ -227,7 +230,10 @@ def test_llvmpipe_renders_in_the_calling_thread_unless_told_and_the_pixels_do_no
         result = subprocess.run([sys.executable, "-c", textwrap.dedent(_FRAMES), str(out)], env=environ,
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 0, result.stderr[-500:]
-        assert result.stdout.split()[0] == (setting or "0")
-        outs[setting] = np.load(out)
+        value, threads = result.stdout.split()
+        assert value == (setting or "0")
+        outs[setting], raster[setting] = np.load(out), int(threads)
+    if raster["2"] > 0:  # Mesa's llvmpipe (a GPU driver starts no llvmpipe threads)
+        assert raster == {None: 0, "2": 2, "1": 1}
     assert outs[None].std() > 0
     assert np.array_equal(outs[None], outs["2"]) and np.array_equal(outs[None], outs["1"])

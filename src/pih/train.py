@@ -301,10 +301,10 @@ ImageAugment = Callable[[torch.Tensor], torch.Tensor]
 
 def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizon: int,
                eef: RolloutModel | None, augment: ImageAugment | None = None) -> torch.Tensor:
-    """Per-sample loss (B,) mm^2 of ``rows`` of ``split`` over a window of ``horizon`` steps: eq. 2
-    (one predicted action rolled out by ``eef``), or a chunked head's first ``horizon`` actions;
-    ``augment`` (training only) applied to the rows' images."""
-    pick = lambda t: None if t is None else t.index_select(0, rows)  # noqa: E731 - a row copy, 3x `t[rows]`
+    """Per-sample loss (B,) mm^2 of ``rows`` (1-d long, B row indices) of ``split`` over a window
+    of ``horizon`` steps: eq. 2 (one predicted action rolled out by ``eef``), or a chunked head's
+    first ``horizon`` actions; ``augment`` (training only) applied to the rows' images."""
+    pick = lambda t: None if t is None else t.index_select(0, rows)  # noqa: E731 - a row copy, 3x faster than t[rows]
     x = pick(split.x)
     prediction = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
     return _window_loss(prediction, split, rows, horizon, eef)

@@ -26,9 +26,10 @@ START_METHOD = "spawn"
 """Worker start method: OpenGL contexts do not survive ``fork``."""
 SINGLE_THREAD_ENV = {
     "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1",
-    "LP_NUM_THREADS": "0",  # Mesa llvmpipe rasterises in the worker's thread (pih.sim.gl.RASTER_THREADS)
 }
-"""Environment of worker processes: one thread each, the pool provides the parallelism."""
+"""Environment of worker processes: one thread each, the pool provides the parallelism. llvmpipe's
+raster threads come from the parent's ``LP_NUM_THREADS`` (the user's, else
+:data:`pih.sim.gl.RASTER_THREADS`, set at ``import pih``)."""
 
 
 @dataclass(frozen=True)

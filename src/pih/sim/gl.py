@@ -7,8 +7,8 @@ with ``PYOPENGL_PLATFORM`` when both are set); otherwise the user's ``PYOPENGL_P
 osmesa), else EGL (Mesa's software rasteriser on a CPU-only machine) when ``libEGL`` is found,
 else OSMesa. When the chosen backend cannot work, rendering is disabled for this process
 (``MUJOCO_GL=disable``) so physics still runs, and :data:`PROBLEM` says why; creating a camera
-then raises :class:`pih.errors.RenderingUnavailable` with that message. With a software
-backend it also sets llvmpipe's raster threads (:data:`RASTER_THREADS`) unless the user did.
+then raises :class:`pih.errors.RenderingUnavailable` with that message. With EGL or OSMesa it
+also sets Mesa llvmpipe's raster threads (:data:`RASTER_THREADS`) unless the user did.
 """
 
 from __future__ import annotations
@@ -29,7 +29,11 @@ RASTER_THREADS = "0"
 the rendering thread itself. A 60x60 wrist frame is one of llvmpipe's 64x64 tiles, so a raster
 thread only adds a hand-off: 1.0 to 1.2 ms a frame against 1.4 to 1.7 ms with llvmpipe's default
 (a thread per core) on the 2-core VM, 1.9 against 2.3 ms for a 240x240 video frame; the pixels
-are the same (``tests/test_render.py``)."""
+are the same (``tests/test_render.py``). It is set in ``os.environ``, so child processes inherit
+it; a large frame would want the threads back (1280x720: 11.4 against 10.3 ms with 2 threads
+here), so set ``LP_NUM_THREADS`` yourself for that. Mesa reads it when the first GL context is
+created: a context made before ``import pih`` keeps llvmpipe's default (as ``MUJOCO_GL`` must also
+be chosen before MuJoCo is imported)."""
 
 PROBLEM: str | None = None
 """Why rendering cannot work in this process, or None."""
