@@ -304,14 +304,15 @@ def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizo
     """Per-sample loss (B,) mm^2 of ``rows`` (1-d long, B row indices) of ``split`` over a window
     of ``horizon`` steps: eq. 2 (one predicted action rolled out by ``eef``), or a chunked head's
     first ``horizon`` actions; ``augment`` (training only) applied to the rows' images."""
-    pick = lambda t: None if t is None else t.index_select(0, rows)  # noqa: E731 - a row copy, 3x faster than t[rows]
+    pick = lambda t: None if t is None else _rows(t, rows)  # noqa: E731
     x = pick(split.x)
     prediction = model(augment(x) if augment is not None and x is not None else x, pick(split.ft), pick(split.ee))
     return _window_loss(prediction, split, rows, horizon, eef)
 
 
 def _rows(t: torch.Tensor, rows: torch.Tensor | slice) -> torch.Tensor:
-    """``t[rows]``: a slice's view, or a gathered copy of the rows of a 1-d long ``rows``."""
+    """``t[rows]``: a slice's view, or a gathered copy of the rows of a 1-d long ``rows``
+    (``index_select``: 17 against 51 us for 256 rows of 512 features)."""
     return t[rows] if isinstance(rows, slice) else t.index_select(0, rows)
 
 
@@ -341,7 +342,7 @@ def evaluate_windows(model: torch.nn.Module, split: SplitTensors, horizon: int, 
     with torch.no_grad():
         for start in range(0, len(split), batch):
             rows = slice(start, min(start + batch, len(split)))
-            prediction = model(*(None if t is None else t[rows] for t in (split.x, split.ft, split.ee)))
+            prediction = model(*(None if t is None else _rows(t, rows) for t in (split.x, split.ft, split.ee)))
             total += float(_window_loss(prediction, split, rows, horizon, eef).sum())
             if horizon > 1:
                 one_step += float(_window_loss(prediction, split, rows, 1, None).sum())

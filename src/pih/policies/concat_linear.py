@@ -78,8 +78,10 @@ def concat_linear(parts: Sequence[torch.Tensor], layer: nn.Linear) -> torch.Tens
     module docstring)."""
     if len(parts) == 1:
         return layer(parts[0])
+    if _plain_only() or any(p.dim() != 2 for p in parts):  # inference returns here, before any sums
+        return layer(torch.cat(parts, dim=-1))
     frozen = sum(p.shape[-1] for p in parts if not p.requires_grad)
     total = sum(p.shape[-1] for p in parts)
-    if _plain_only() or any(p.dim() != 2 for p in parts) or frozen == total or 2 * frozen < total:
+    if frozen == total or 2 * frozen < total:  # nothing to train, or most columns trained
         return layer(torch.cat(parts, dim=-1))
     return _ConcatLinear.apply(layer.weight, layer.bias, *parts)
