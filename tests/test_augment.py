@@ -139,6 +139,27 @@ def test_training_draws_versions_of_the_train_split_and_evaluates_on_clean_featu
     assert torch.equal(epoch.actions, data.splits["train"].actions)
 
 
+def test_a_cached_feature_run_draws_the_normalised_versions_of_the_raw_draw(real_demos: Path, tmp_path: Path) -> None:
+    """The run normalises the versions once; each epoch's drawn rows are, bit for bit, the
+    normalised rows the raw draw (same generator) would give, and only the network's inputs are kept."""
+    spec = get_controller("resnet+ft-feat")
+    cfg = TrainConfig(data=real_demos, controller=spec.name, out=tmp_path / "x", augment="shift",
+                      augment_copies=2, augment_pad=PAD, **FAST)
+    weights = resolve_encoder_weights("random")
+    dataset = features.read_dataset(real_demos, train_mod.array_keys(spec, cfg))
+    run = train_mod._make_run(cfg, spec, dataset, weights, None, None, features.dataset_fingerprint(real_demos),
+                              False, None)
+    assert run.data.net_versions is not None and run.data.net_versions.shape == run.data.train_versions.shape
+    raw = dataclasses.replace(run.data, net_versions=None,
+                              splits={k: dataclasses.replace(v, net_inputs=None) for k, v in run.data.splits.items()})
+    drawn = train_mod.epoch_train_split(run.data, torch.Generator().manual_seed(0))
+    plain = train_mod.epoch_train_split(raw, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        want = run.model.normalize_inputs({"image": plain.x, "ft": plain.ft, "ee": plain.ee})
+    assert drawn.x is None and not torch.equal(plain.x, raw.splits["train"].x), "a draw, not the clean features"
+    assert torch.equal(drawn.net_inputs[0], want["image"]) and torch.equal(drawn.net_inputs[1], want["ft"])
+
+
 # ------------------------------------------------------------------------------ runs
 def test_a_run_records_the_augmentation_loads_exports_and_resumes_only_alike(real_demos: Path,
                                                                               tmp_path: Path) -> None:

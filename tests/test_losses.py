@@ -58,6 +58,25 @@ def test_k1_is_the_plain_mse_in_mm2() -> None:
     torch.testing.assert_close(loss, ((first - target) * 1e3).pow(2).sum(1).mean())
 
 
+def test_one_step_per_sample_loss_is_the_masked_mean_bit_for_bit() -> None:
+    """K = 1 skips the mask's arithmetic; the losses and their gradients are those of the masked
+    mean over the window, bit for bit (a run's weights must not depend on the shortcut)."""
+    from pih.policies.losses import per_sample_loss
+
+    g = torch.Generator().manual_seed(0)
+    predicted = (2e-3 * torch.randn(257, 1, 3, generator=g)).requires_grad_()
+    target = 2e-3 * torch.randn(257, 1, 3, generator=g)
+    mask = torch.ones(257, 1, dtype=torch.bool)
+    got = per_sample_loss(predicted, target, mask)
+    (got_grad,) = torch.autograd.grad(got.mean(), predicted)
+    err = ((predicted - target) * LOSS_SCALE).pow(2).sum(-1)
+    m = mask.to(err.dtype)
+    want = (err * m).sum(-1) / m.sum(-1).clamp_min(1.0)
+    (want_grad,) = torch.autograd.grad(want.mean(), predicted)
+    assert got.shape == (257,)
+    assert torch.equal(got, want) and torch.equal(got_grad, want_grad)
+
+
 def test_windows_mask_steps_past_the_episode_end() -> None:
     index, mask = windows(torch.tensor([3, 1, 2]), 3)
     assert mask.tolist() == [[True, True, True], [True, True, False], [True, False, False],

@@ -153,6 +153,41 @@ def test_validation_losses_are_the_mean_per_sample_losses_of_every_row(demos: Pa
     assert want[0] != pytest.approx(want[1], rel=1e-3), "the two windows differ"
 
 
+@pytest.mark.parametrize("name, horizon, conditioning", [("resnet+ee+ft-feat", 1, "none"), ("resnet+ft", 3, "clip")])
+def test_a_split_with_its_normalised_inputs_trains_the_raw_splits_bits(demos: Path, eef: Path, name: str,
+                                                                        horizon: int, conditioning: str) -> None:
+    """A cached-feature run normalises each split once (:func:`with_net_inputs`); two epochs on
+    those rows give the weights and the valid losses of two epochs on the raw rows, bit for bit,
+    with the EEf rollout starting from the raw ee (the K = 3 controller normalises no ee)."""
+    import copy
+
+    from pih.policies.controllers import build_net
+    from pih.policies.registry import get_controller
+
+    split = load_split(demos, "train", ["ft", "ee", "actions"])
+    n = len(split["actions"])
+    g = torch.Generator().manual_seed(2)
+    data = train_mod.SplitTensors(torch.randn(n, 512, generator=g), torch.from_numpy(split["ft"]),
+                                  torch.from_numpy(split["ee"]), torch.from_numpy(split["actions"]),
+                                  *windows(torch.from_numpy(np.diff(split.starts)), horizon))
+    net = build_net(get_controller(name), seed=0, input_conditioning=conditioning)
+    net.fit_normalizers({"image": data.x, "ft": data.ft, "ee": data.ee, "action": data.actions})
+    same = copy.deepcopy(net)
+    normalised = train_mod.with_net_inputs(data, same)
+    image, ft, ee = normalised.net_inputs
+    assert not torch.equal(image, data.x) and torch.equal(normalised.ee, data.ee)
+    assert (ee is None) == ("ee" not in get_controller(name).keys)
+    rollout = train_mod.as_rollout_model(Policy.load(eef).module.net) if horizon > 1 else None
+    cfg = TrainConfig(data=demos, controller=name, out=Path("unused"), batch_size=64, horizon=horizon)
+    optimizers = [torch.optim.Adam(m.parameters(), lr=1e-3, fused=True) for m in (net, same)]
+    for _ in range(2):
+        for model, optimizer, split_ in ((net, optimizers[0], data), (same, optimizers[1], normalised)):
+            train_mod.train_epoch(model, optimizer, split_, cfg, rollout, torch.Generator().manual_seed(0))
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), same.state_dict().values()))
+    assert train_mod.evaluate_windows(net, data, horizon, rollout, batch=100) == \
+        train_mod.evaluate_windows(same, normalised, horizon, rollout, batch=100)
+
+
 def test_same_seed_same_weights_other_seed_other_weights(demos: Path, tmp_path: Path) -> None:
     a = _weights(train(_cfg(demos, tmp_path / "a", "resnet+ft"), progress=False))
     b = _weights(train(_cfg(demos, tmp_path / "b", "resnet+ft"), progress=False))

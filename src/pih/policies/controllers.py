@@ -120,7 +120,12 @@ class ControllerNet(nn.Module):
                 clip.fit(self.norms[key](data[key].float()))
 
     def forward(self, feat: torch.Tensor | None, ft: torch.Tensor | None, ee: torch.Tensor | None) -> torch.Tensor:
-        inputs = self.normalize_inputs({"image": feat, "ft": ft, "ee": ee})
+        return self.forward_normalized(self.normalize_inputs({"image": feat, "ft": ft, "ee": ee}))
+
+    def forward_normalized(self, inputs: dict[str, torch.Tensor | None]) -> torch.Tensor:
+        """:meth:`forward` after :meth:`normalize_inputs`: ``inputs`` are its output (``image``,
+        ``ft``, ``ee``, normalised, None where unused), for a caller that normalises a whole split
+        once (training on cached features: the same elementwise ops, so the same bits)."""
         parts = [inputs["image"]] if self.spec.image else []
         parts += [inputs[k] for k in self.spec.raw]
         if self.feature_mlp is not None:

@@ -81,6 +81,8 @@ def per_sample_loss(predicted: torch.Tensor, target: torch.Tensor, mask: torch.T
     inside the episode (``mask[:, 0]`` must be all True).
     """
     err = ((predicted - target) * LOSS_SCALE).pow(2).sum(-1)
+    if err.shape[-1] == 1:  # K = 1: step 0 is always valid; the masked mean below gives these bits
+        return err[:, 0]
     m = mask.to(err.dtype)
     return (err * m).sum(-1) / m.sum(-1).clamp_min(1.0)
 
