@@ -149,15 +149,19 @@ def test_a_cached_feature_run_draws_the_normalised_versions_of_the_raw_draw(real
     dataset = features.read_dataset(real_demos, train_mod.array_keys(spec, cfg))
     run = train_mod._make_run(cfg, spec, dataset, weights, None, None, features.dataset_fingerprint(real_demos),
                               False, None)
-    assert run.data.net_versions is not None and run.data.net_versions.shape == run.data.train_versions.shape
-    raw = dataclasses.replace(run.data, net_versions=None,
-                              splits={k: dataclasses.replace(v, net_inputs=None) for k, v in run.data.splits.items()})
+    raw = dataclasses.replace(run.data, splits=dict(run.data.splits))
+    train_mod.normalise_once(run)
+    assert run.data.train_versions is None and run.data.net_versions.shape == raw.train_versions.shape
+    assert all(s.x is None and s.net_inputs is not None for s in run.data.splits.values())
     drawn = train_mod.epoch_train_split(run.data, torch.Generator().manual_seed(0))
     plain = train_mod.epoch_train_split(raw, torch.Generator().manual_seed(0))
     with torch.no_grad():
         want = run.model.normalize_inputs({"image": plain.x, "ft": plain.ft, "ee": plain.ee})
-    assert drawn.x is None and not torch.equal(plain.x, raw.splits["train"].x), "a draw, not the clean features"
+    assert not torch.equal(plain.x, raw.splits["train"].x), "a draw, not the clean features"
     assert torch.equal(drawn.net_inputs[0], want["image"]) and torch.equal(drawn.net_inputs[1], want["ft"])
+    stale = dataclasses.replace(raw, splits=run.data.splits)  # normalised rows beside raw versions
+    with pytest.raises(ValueError, match="net_versions"):
+        train_mod.epoch_train_split(stale, torch.Generator().manual_seed(0))
 
 
 # ------------------------------------------------------------------------------ runs

@@ -153,12 +153,14 @@ def test_validation_losses_are_the_mean_per_sample_losses_of_every_row(demos: Pa
     assert want[0] != pytest.approx(want[1], rel=1e-3), "the two windows differ"
 
 
-@pytest.mark.parametrize("name, horizon, conditioning", [("resnet+ee+ft-feat", 1, "none"), ("resnet+ft", 3, "clip")])
+@pytest.mark.parametrize("name, horizon, conditioning",
+                         [("resnet+ee+ft-feat", 1, "none"), ("resnet+ft", 3, "clip"), ("resnet+ee", 2, "none")])
 def test_a_split_with_its_normalised_inputs_trains_the_raw_splits_bits(demos: Path, eef: Path, name: str,
                                                                         horizon: int, conditioning: str) -> None:
     """A cached-feature run normalises each split once (:func:`with_net_inputs`); two epochs on
-    those rows give the weights and the valid losses of two epochs on the raw rows, bit for bit,
-    with the EEf rollout starting from the raw ee (the K = 3 controller normalises no ee)."""
+    those rows give the weights and the losses of two epochs on the raw rows, bit for bit, with
+    the EEf rollout starting from the raw ee (``resnet+ft`` normalises no ee, ``resnet+ee`` does).
+    The statistics come from half the rows, so the other half reaches the clip's clamps."""
     import copy
 
     from pih.policies.controllers import build_net
@@ -171,12 +173,19 @@ def test_a_split_with_its_normalised_inputs_trains_the_raw_splits_bits(demos: Pa
                                   torch.from_numpy(split["ee"]), torch.from_numpy(split["actions"]),
                                   *windows(torch.from_numpy(np.diff(split.starts)), horizon))
     net = build_net(get_controller(name), seed=0, input_conditioning=conditioning)
-    net.fit_normalizers({"image": data.x, "ft": data.ft, "ee": data.ee, "action": data.actions})
+    half = slice(0, n // 2)
+    net.fit_normalizers({"image": data.x[half], "ft": data.ft[half], "ee": data.ee[half],
+                         "action": data.actions[half]})
     same = copy.deepcopy(net)
     normalised = train_mod.with_net_inputs(data, same)
     image, ft, ee = normalised.net_inputs
-    assert not torch.equal(image, data.x) and torch.equal(normalised.ee, data.ee)
+    with torch.no_grad():
+        assert normalised.x is None and torch.equal(image, net.norms["image"](data.x))
+    assert torch.equal(normalised.ee, data.ee), "the rollout's raw ee stays"
     assert (ee is None) == ("ee" not in get_controller(name).keys)
+    if conditioning == "clip":
+        with torch.no_grad():
+            assert not torch.equal(ft, net.norms["ft"](data.ft)), "some rows reach the clamps"
     rollout = train_mod.as_rollout_model(Policy.load(eef).module.net) if horizon > 1 else None
     cfg = TrainConfig(data=demos, controller=name, out=Path("unused"), batch_size=64, horizon=horizon)
     optimizers = [torch.optim.Adam(m.parameters(), lr=1e-3, fused=True) for m in (net, same)]
@@ -222,6 +231,47 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(demos: Path, e
     rows = (cut.out / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 5
     assert train(dataclasses.replace(cut, resume=True), progress=False) == cut.out  # finished: left as it is
+
+
+def test_a_resumed_run_normalises_with_the_statistics_of_its_state(demos: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """The normaliser buffers a resume loads (here made to differ from a fresh fit, as after a
+    rebuilt feature cache) are the ones the run trains and is scored under: the summary's test loss
+    is the saved network's own on the raw test rows."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from pih.data import features
+    from pih.policies.registry import get_controller
+
+    cfg = _cfg(demos, tmp_path / "cut", "resnet+ee", epochs=3)
+    checkpoint = train_mod._checkpoint_epoch
+
+    def interrupt(*args):
+        checkpoint(*args)
+        raise KeyboardInterrupt("after epoch 1")
+    monkeypatch.setattr(train_mod, "_checkpoint_epoch", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, progress=False)
+    monkeypatch.setattr(train_mod, "_checkpoint_epoch", checkpoint)
+    state = cfg.out / "state.safetensors"
+    tensors = load_file(str(state))
+    for prefix in ("model/", "best/"):
+        tensors[f"{prefix}norms.image.std"] = tensors[f"{prefix}norms.image.std"] * 1.5
+        tensors[f"{prefix}norms.ee.mean"] = tensors[f"{prefix}norms.ee.mean"] + 0.01
+    with safe_open(str(state), framework="pt") as f:
+        meta = f.metadata()
+    save_file(tensors, str(state), metadata=meta)
+    run = train(dataclasses.replace(cfg, resume=True), progress=False)
+    policy = Policy.load(run)
+    net = policy.module.net
+    torch.testing.assert_close(net.norms["image"].std, tensors["best/norms.image.std"], rtol=0, atol=0)
+    spec = get_controller("resnet+ee")
+    dataset = features.read_dataset(demos, train_mod.array_keys(spec, cfg))
+    weights = train_mod.run_encoder_weights(cfg.encoder_weights, dataset.env_config, progress=False)
+    data = train_mod.load_data(cfg, spec, dataset, weights, None, features.dataset_fingerprint(demos), False)
+    summary = json.loads((run / "summary.json").read_text())
+    assert train_mod.evaluate(net, data.splits["test"], 1, None) == pytest.approx(summary["test_loss"], rel=1e-6)
 
 
 def test_resume_with_other_settings_is_refused(demos: Path, tmp_path: Path) -> None:

@@ -205,7 +205,8 @@ SELECTIONS: tuple[str, ...] = ("horizon", "one_step")
 @dataclass
 class SplitTensors:
     """One split in memory. ``x``: image features (N, 512) float32 (frozen encoder), images
-    (N, H, W, 3) uint8 (finetune) or None; ``ft`` (N, 6); ``ee`` (N, 3) m; ``actions`` (N, 3) m;
+    (N, H, W, 3) uint8 (finetune) or None (no image, or kept only as :attr:`net_inputs`);
+    ``ft`` (N, 6); ``ee`` (N, 3) m; ``actions`` (N, 3) m;
     ``index`` (N, K) targets' rows and ``mask`` (N, K) their validity (see ``losses.windows``;
     K is the run's loss window, the chunk H for a chunked head)."""
 
@@ -232,12 +233,14 @@ class SplitTensors:
 
 
 def with_net_inputs(split: SplitTensors, net: ControllerNet) -> SplitTensors:
-    """``split`` with :attr:`SplitTensors.net_inputs` from ``net``'s fitted normalisers (no
-    gradients): normalising a split once instead of every batch of every epoch is the same
-    elementwise arithmetic, so the same bits, and 6-8 % of a cached-feature epoch less."""
+    """``split`` with :attr:`SplitTensors.net_inputs` from ``net``'s normalisers as they are now
+    (no gradients), its raw image features dropped (``x`` None; ``ft`` and ``ee`` stay: the EEf
+    rollout starts from the raw ee). Normalising a split once instead of every batch of every epoch
+    is the same elementwise arithmetic, so the same bits; the split then belongs to ``net``
+    (another network's statistics would not be applied)."""
     with torch.no_grad():
         inputs = net.normalize_inputs({"image": split.x, "ft": split.ft, "ee": split.ee})
-    return dataclasses.replace(split, net_inputs=(inputs["image"], inputs["ft"], inputs["ee"]))
+    return dataclasses.replace(split, x=None, net_inputs=(inputs["image"], inputs["ft"], inputs["ee"]))
 
 
 @dataclass
@@ -249,8 +252,9 @@ class TrainingData:
     """(C + 1, N, 512) float32: the train split's clean features (version 0) and those of its C
     cached shifted copies; None without augmentation of cached features."""
     net_versions: torch.Tensor | None = None
-    """:attr:`train_versions` through the controller's image normaliser, when the splits carry
-    :attr:`SplitTensors.net_inputs` (set by the run; :func:`epoch_train_split` draws from it)."""
+    """:attr:`train_versions` through the controller's image normaliser, which then replaces them
+    (:func:`normalise_once`; :func:`epoch_train_split` draws from it when the train split carries
+    :attr:`SplitTensors.net_inputs`)."""
 
 
 def array_keys(spec: ControllerSpec, cfg: TrainConfig) -> list[str]:
@@ -294,18 +298,21 @@ def _train_versions(cfg: TrainConfig, dataset: feats.Dataset, weights: EncoderWe
 def epoch_train_split(data: TrainingData, generator: torch.Generator) -> SplitTensors:
     """The train split one epoch trains on: as it is without cached copies; else each sample's
     image features drawn uniformly from its C + 1 versions (one ``randint`` of N from
-    ``generator``, the run's shuffling stream, before the epoch's shuffle). With
-    :attr:`TrainingData.net_versions` the drawn rows are the normalised ones, in ``net_inputs``
-    (``x`` is then None: the network reads nothing else)."""
+    ``generator``, the run's shuffling stream, before the epoch's shuffle). A normalised train
+    split (:func:`normalise_once`) draws the same rows from :attr:`TrainingData.net_versions`
+    into its ``net_inputs``."""
     train = data.splits["train"]
-    if data.train_versions is None:
+    normalised = train.net_inputs is not None
+    if normalised and data.train_versions is not None and data.net_versions is None:
+        raise ValueError("a normalised train split draws from net_versions (normalise_once), not raw versions")
+    versions = data.net_versions if normalised else data.train_versions
+    if versions is None:
         return train
-    versions = data.train_versions
     choice = torch.randint(0, len(versions), (len(train),), generator=generator).to(versions.device)
-    rows = torch.arange(len(train), device=versions.device)
-    if data.net_versions is not None and train.net_inputs is not None:  # the network reads only these
-        return dataclasses.replace(train, x=None, net_inputs=(data.net_versions[choice, rows], *train.net_inputs[1:]))
-    return dataclasses.replace(train, x=versions[choice, rows])
+    drawn = versions[choice, torch.arange(len(train), device=versions.device)]
+    if normalised:
+        return dataclasses.replace(train, net_inputs=(drawn, *train.net_inputs[1:]))
+    return dataclasses.replace(train, x=drawn)
 
 
 def _to_split_tensors(read: SplitArrays, features: torch.Tensor | None, cfg: TrainConfig) -> SplitTensors:
@@ -317,6 +324,8 @@ def _to_split_tensors(read: SplitArrays, features: torch.Tensor | None, cfg: Tra
 
 # --------------------------------------------------------------------------- loss
 Predictor = Callable[[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None], torch.Tensor]
+"""A network on a split's raw ``(x, ft, ee)`` rows; on a split with ``net_inputs`` it must be the
+:class:`ControllerNet` they were normalised for (its ``forward_normalized`` is called)."""
 
 
 ImageAugment = Callable[[torch.Tensor], torch.Tensor]
@@ -327,17 +336,19 @@ def batch_loss(model: Predictor, split: SplitTensors, rows: torch.Tensor, horizo
                eef: RolloutModel | None, augment: ImageAugment | None = None) -> torch.Tensor:
     """Per-sample loss (B,) mm^2 of ``rows`` (1-d long, B row indices) of ``split`` over a window
     of ``horizon`` steps: eq. 2 (one predicted action rolled out by ``eef``), or a chunked head's
-    first ``horizon`` actions; ``augment`` (training only) applied to the rows' images."""
+    first ``horizon`` actions; ``augment`` (training only, raw images) applied to the rows' images."""
     return _window_loss(_predict(model, split, rows, augment), split, rows, horizon, eef)
 
 
 def _predict(model: Predictor, split: SplitTensors, rows: torch.Tensor | slice,
              augment: ImageAugment | None = None) -> torch.Tensor:
     """The model's output for ``rows`` of ``split``: on its normalised inputs when the split has
-    them (``model`` is then a :class:`ControllerNet`), else on the raw ones (``augment`` applied
-    to the images)."""
+    them (``model`` is then the :class:`ControllerNet` they were normalised for), else on the raw
+    ones (``augment`` applied to the images)."""
     pick = lambda t: None if t is None else _rows(t, rows)  # noqa: E731
     if split.net_inputs is not None:
+        if augment is not None:
+            raise ValueError("augment shifts raw images; a normalised split has none")
         image, ft, ee = (pick(t) for t in split.net_inputs)
         return model.forward_normalized({"image": image, "ft": ft, "ee": ee})
     x = pick(split.x)
@@ -662,16 +673,26 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
     if data.train_versions is not None:
         data.train_versions = data.train_versions.to(device)
-    if isinstance(model, ControllerNet):  # cached features: normalise each split once
-        data.splits = {k: with_net_inputs(v, model) for k, v in data.splits.items()}
-        if data.train_versions is not None:
-            with torch.no_grad():
-                data.net_versions = model.normalize_inputs({"image": data.train_versions, "ft": None, "ee": None})["image"]
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
                                  fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x
     generator = torch.Generator().manual_seed(cfg.seed)
     return _Run(cfg, spec, model, optimizer, generator, data, eef_net.to(device) if eef_net is not None else None,
                 _batch_augment(cfg, spec, generator))
+
+
+def normalise_once(run: _Run) -> None:
+    """A cached-feature run (``run.model`` a :class:`ControllerNet`): every split, and the
+    augmentation's versions, through the network's normalisers once (:func:`with_net_inputs`;
+    the raw features are dropped). Called once the network's buffers are final for the run, after a
+    resume has loaded its state; a fine-tuning run (a :class:`PolicyModule` on images) is left as it is."""
+    if not isinstance(run.model, ControllerNet) or run.data.splits["train"].net_inputs is not None:
+        return
+    data = run.data
+    data.splits = {k: with_net_inputs(v, run.model) for k, v in data.splits.items()}
+    if data.train_versions is not None:
+        with torch.no_grad():
+            data.net_versions = run.model.normalize_inputs({"image": data.train_versions, "ft": None, "ee": None})["image"]
+        data.train_versions = None
 
 
 def _batch_augment(cfg: TrainConfig, spec: ControllerSpec, generator: torch.Generator) -> ImageAugment | None:
@@ -838,6 +859,7 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
     loop, best = LoopState(), {}
     if resuming and (cfg.out / STATE_FILE).is_file():
         loop, best = _load_state(cfg.out, run.model, run.optimizer, run.generator)
+    normalise_once(run)  # with the buffers the run trains under (a resumed state's)
     best = _run_epochs(run, loop, best, progress)
     _finish(run, loop, best, encoder, fingerprint)
     return cfg.out
