@@ -4,7 +4,7 @@
   ``random`` encoder, ``REAL_EPOCHS`` epochs) gives samples/s of the whole loop (train epoch,
   valid pass, per-epoch checkpoint) and the recorded steps per demonstration.
 - The same loop (``pih.train.train_epoch`` + ``pih.train.evaluate`` on splits normalised once,
-  :func:`pih.train.with_net_inputs`, with the fused Adam step, as a run does) on synthetic tensors the size
+  :func:`pih.train.with_net_inputs`, with the run's optimizer, :func:`pih.train.make_optimizer`) on synthetic tensors the size
   of the paper's 1000-demo file (features (N, 512), F/T, tip, actions; demos of the measured
   length, split 60/20/20) times one controller at full size: seconds per epoch, and
   the paper preset's epochs (the most; early stopping ends sooner) epochs against the 60 s target. Both
@@ -74,7 +74,7 @@ def synthetic_epoch_seconds(steps_per_demo: int, horizon: int) -> tuple[float, i
     """Seconds per epoch (train + valid) of one controller on a 1000-demo-sized file, and its train samples."""
     from pih.data.splits import split_sizes
     from pih.policies.controllers import build_net, get_controller
-    from pih.train import TrainConfig, as_rollout_model, evaluate, train_epoch, with_net_inputs
+    from pih.train import TrainConfig, as_rollout_model, evaluate, make_optimizer, train_epoch, with_net_inputs
 
     n_train, n_valid, _ = split_sizes(PAPER_DEMOS)
     train_split = synthetic_split(n_train, steps_per_demo, horizon, 0)
@@ -90,7 +90,7 @@ def synthetic_epoch_seconds(steps_per_demo: int, horizon: int) -> tuple[float, i
         eef = as_rollout_model(freeze(eef_net))
     cfg = TrainConfig(data=Path("synthetic"), controller=CONTROLLER, out=Path("unused"), horizon=horizon)
     train_split, valid_split = with_net_inputs(train_split, net), with_net_inputs(valid_split, net)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
+    optimizer = make_optimizer(net, cfg, torch.device("cpu"))
     generator = torch.Generator().manual_seed(0)
     train_epoch(net, optimizer, train_split, cfg, eef, generator)  # warm-up
     start = time.perf_counter()

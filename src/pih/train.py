@@ -56,6 +56,7 @@ from pih.data.augment import AUGMENTATIONS, DEFAULT_COPIES, DEFAULT_PAD, MAX_PAD
 from pih.data.demos import SplitArrays
 from pih.errors import PihError
 from pih.io import atomic_path, read_json, write_json
+from pih.optim import LeanAdam
 from pih.policies.chunking import CHUNK_EXECUTIONS, DEFAULT_DECAY, ChunkSpec
 from pih.policies.conditioning import INPUT_CONDITIONING
 from pih.policies.controllers import ControllerNet, ControllerSpec, PolicyModule, build_net, get_controller
@@ -664,6 +665,13 @@ def _build_model(cfg: TrainConfig, spec: ControllerSpec, encoder: ImageEncoder |
     return net
 
 
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.Optimizer:
+    """The run's Adam (``cfg.lr``, L2 ``cfg.weight_decay``) over ``model``'s parameters: the fused
+    kernel on CPU and CUDA (one kernel a step, ~1.4x the optimizer step), called without Adam's
+    per-step Python bookkeeping (:class:`pih.optim.LeanAdam`: the same bits, 1.07x a K = 1 epoch)."""
+    return LeanAdam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=device.type in ("cpu", "cuda"))
+
+
 def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, weights: EncoderWeights | None,
               encoder: ImageEncoder | None, eef_net: ControllerNet | None, fingerprint: str, progress: bool,
               feature_threads: int | None) -> _Run:
@@ -673,8 +681,7 @@ def _make_run(cfg: TrainConfig, spec: ControllerSpec, dataset: feats.Dataset, we
     data.splits = {k: v.to(device) for k, v in data.splits.items()}
     if data.train_versions is not None:
         data.train_versions = data.train_versions.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                 fused=device.type in ("cpu", "cuda"))  # one kernel per step: ~1.4x
+    optimizer = make_optimizer(model, cfg, device)
     generator = torch.Generator().manual_seed(cfg.seed)
     return _Run(cfg, spec, model, optimizer, generator, data, eef_net.to(device) if eef_net is not None else None,
                 _batch_augment(cfg, spec, generator))
