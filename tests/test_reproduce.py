@@ -105,6 +105,9 @@ def test_smoke_writes_runs_evaluations_and_figures(study) -> None:
         run = root / "runs" / f"{paper.network_id}_{paper.controller}"
         assert json.loads((run / "config.json").read_text())["encoder"]["sha256"] == encoder.stem
         assert (run / "model.safetensors").stat().st_size < encoder.stat().st_size / 10
+    # the large machine-read files are compact JSON (a quarter of the indented size): one line each
+    records = [root / "results.json", *sorted((root / "evals").rglob("*.json"))]
+    assert len(records) > 30 and all(f.read_text().count("\n") == 1 for f in records)
     for name, size in (("success_by_controller", (1320, 462)), ("trajectories", (1100, 462)),
                        ("loss_curves", (1430, 440))):
         assert_figure(root / "figures" / f"{name}.png", size)

@@ -99,10 +99,15 @@ def locked(lock_file: str | Path, blocking: bool = True) -> Iterator[bool]:
         os.close(fd)
 
 
-def write_json(target: str | Path, obj: Any) -> None:
-    """Write ``obj`` as indented JSON, atomically."""
+def write_json(target: str | Path, obj: Any, compact: bool = False) -> None:
+    """Write ``obj`` as JSON, atomically: indented (files a person reads: configs, summaries,
+    markers), or with ``compact`` on one line without spaces (the large machine-read records:
+    evaluation records with their traces, a study's ``results.json``; a quarter of the indented
+    size, and written by ``json``'s C encoder, about 4x faster)."""
+    text = (json.dumps(obj, separators=(",", ":"), default=_jsonable) if compact
+            else json.dumps(obj, indent=2, sort_keys=False, default=_jsonable))
     with atomic_path(target) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_jsonable) + "\n")
+        tmp.write_text(text + "\n")
 
 
 def read_json(path: str | Path, what: str = "file") -> Any:

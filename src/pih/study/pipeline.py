@@ -259,7 +259,7 @@ def write_report(root: Path, settings: StudySettings, graph: Graph, p: Plan, tim
                    "by_kind": time_by_kind(graph, markers), "ran": list(p.todo), "cached": list(p.done),
                    "report_html": page},
     }
-    write_json(root / "results.json", results)
+    write_json(root / "results.json", results, compact=True)
     return rows
 
 

@@ -702,7 +702,7 @@ def _eval(ctx: Context) -> dict:
         source = CheckpointSource(trained_run(ctx.input(dep)))
     env = None if conditions is None else env_config_for(conditions, source.env_config())
     record = evaluate(source, settings, workers=1, env_config=env)
-    write_json(ctx.out, record)
+    write_json(ctx.out, record, compact=True)
     return {"summary": record["summary"]}
 
 
