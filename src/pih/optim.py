@@ -2,8 +2,9 @@
 
 ``torch.optim.Adam(fused=True)`` does its arithmetic in one kernel (``torch._fused_adam_``), but
 every ``step()`` first walks the parameters in Python (lazy state, sparse and complex checks,
-grouping by device and dtype, scalar conversions): about 120 us of a 160 us step for a
-controller head's six tensors on this VM, some 5 % of a K = 1 training step. :class:`LeanAdam` is
+grouping by device and dtype, scalar conversions): about 120 us of a 280 us step for a
+controller head's parameters on this VM (the two kernel calls are the other 160 us), some 5 % of a
+K = 1 training step. :class:`LeanAdam` is
 that optimizer with a shorter ``step``: once every parameter that has a gradient has its state
 (from the first step on, and after a resume's ``load_state_dict``), it makes the same two calls
 Adam's fused path makes, ``torch._foreach_add_`` on the step counts and ``torch._fused_adam_``
@@ -50,7 +51,7 @@ class LeanAdam(torch.optim.Adam):
         """One Adam step; returns the closure's loss when one is given (that call is Adam's own)."""
         work = None if closure is not None else self._lean_groups()
         if work is None:
-            return super().step(closure)
+            return _adam_step(self, closure)
         with torch.no_grad():
             for group, params, states in work:
                 steps = [s["step"] for s in states]
@@ -61,3 +62,13 @@ class LeanAdam(torch.optim.Adam):
                                    beta1=float(beta1), beta2=float(beta2), weight_decay=group["weight_decay"],
                                    eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
         return None
+
+
+def _adam_step(optimizer: LeanAdam, closure):
+    """``torch.optim.Adam.step`` itself: once an Adam has been built, torch wraps that method
+    with the step hooks and profiler range (``Optimizer.profile_hook_step``), which this class's
+    own wrapped ``step`` has already run, so the wrapper is skipped here (hooks run once)."""
+    step = torch.optim.Adam.step
+    if getattr(step, "hooked", False):
+        step = step.__wrapped__
+    return step(optimizer, closure)

@@ -667,8 +667,9 @@ def _build_model(cfg: TrainConfig, spec: ControllerSpec, encoder: ImageEncoder |
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.Optimizer:
     """The run's Adam (``cfg.lr``, L2 ``cfg.weight_decay``) over ``model``'s parameters: the fused
-    kernel on CPU and CUDA (one kernel a step, ~1.4x the optimizer step), called without Adam's
-    per-step Python bookkeeping (:class:`pih.optim.LeanAdam`: the same bits, 1.07x a K = 1 epoch)."""
+    kernel on CPU and CUDA (one kernel a step, ~1.4x the optimizer step); on CPU it is called
+    without Adam's per-step Python bookkeeping (:class:`pih.optim.LeanAdam`: the same bits, 1.07x
+    a K = 1 epoch), on CUDA through Adam's own step."""
     return LeanAdam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=device.type in ("cpu", "cuda"))
 
 
