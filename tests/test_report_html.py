@@ -205,7 +205,7 @@ def test_the_page_is_self_contained_and_says_what_it_cannot_play(study) -> None:
     assert "none to play back: no failure in 3 episodes" in text  # expert
     assert "none to play back: 3 full insertion(s), none traced" in text  # 2.1
     assert "none to play back: 2 failure(s), none traced" in text
-    assert study["timing"]["total_s"] < 20
+    assert 0 < study["timing"]["playback_s"] <= study["timing"]["total_s"]  # what the study records; speed: make bench
 
 
 def test_without_opengl_the_page_says_why_there_is_no_playback(study, monkeypatch, tmp_path: Path) -> None:

@@ -130,7 +130,7 @@ def test_smoke_writes_a_self_contained_html_report(study) -> None:
     assert players + missing == 2 * 23 and players >= 23  # every smoke episode is traced: one clip a row at least
     assert "http://" not in text and "https://" not in text and 'src="data:image/png;base64,' in text
     timing = json.loads((root / "results.json").read_text())["timing"]["report_html"]
-    assert 0 < timing["playback_s"] <= timing["total_s"] < 60
+    assert 0 < timing["playback_s"] <= timing["total_s"]  # recorded; how fast is make bench's (no timed tests)
 
 
 def test_a_run_folder_is_loadable_by_pih_eval_and_reproduces_its_row(study, tmp_path: Path) -> None:
