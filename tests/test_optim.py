@@ -30,8 +30,8 @@ def _grads(net: torch.nn.Module, steps: int, seed: int = 0) -> list[list[torch.T
 
 def _groups(net: torch.nn.Module, split: bool) -> list:
     """All parameters in one group, or (``split``) three groups: the head with its own learning
-    rate and decay, the feature MLP, and the action normaliser's buffers' stand-in, a group whose
-    one parameter never has a gradient."""
+    rate and decay, the feature MLP, and a group whose one parameter (not in the network) never
+    has a gradient."""
     if not split:
         return list(net.parameters())
     idle = torch.nn.Parameter(torch.zeros(3))
