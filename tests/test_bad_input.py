@@ -140,6 +140,8 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
                                       "--no-progress"], "episodes must be >= 1", None),
     "zero-episodes-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--episodes", "0", "--out",
                                            str(i.tmp / "study"), "--no-progress"], "episodes must be >= 1", None),
+    "zero-epochs-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--epochs", "0", "--out",
+                                         str(i.tmp / "study"), "--no-progress"], "epochs must be >= 1", None),
     "horizon-0": (_train("{i.demos}", "--horizon", "0"), "horizon must be >= 1", None),
     "augment-unknown": (_train("{i.demos}", "--augment", "crop"), "augment must be one of none, shift, not 'crop'",
                         None),

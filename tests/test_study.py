@@ -82,10 +82,15 @@ def test_presets_and_overrides() -> None:
     assert PRESETS["paper"].demos == 1000 and PRESETS["paper"].episodes == 20
     assert PRESETS["smoke"].encoder_weights == "random" and PRESETS["quick"].encoder_weights == "sim"
     assert resolve("smoke", seeds=3, episodes=5).seeds == 3
+    shorter = resolve("paper", epochs=30)
+    assert (shorter.epochs, shorter.eef_epochs) == (30, PRESETS["paper"].eef_epochs)
+    assert dataclasses.replace(shorter, epochs=PRESETS["paper"].epochs) == PRESETS["paper"]
     with pytest.raises(PihError, match="unknown preset 'nope'; choose one of: smoke, quick, paper"):
         resolve("nope")
     with pytest.raises(PihError, match="invalid study setting: episodes must be >= 1"):
         resolve("smoke", episodes=0)
+    with pytest.raises(PihError, match="invalid study setting: epochs must be >= 1"):
+        resolve("paper", epochs=0)
 
 
 # ------------------------------------------------------------------ the store and execute()

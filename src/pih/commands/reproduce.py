@@ -25,6 +25,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--out", type=Path, default=Path("results"), help="study folder (default results/)")
     p.add_argument("--seeds", type=int, default=None, help="training seeds per network (default 1)")
     p.add_argument("--episodes", type=int, default=None, help="insertions per network and protocol (paper: 20)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help="training epochs of each controller (paper and thorough: 100; the EEf keeps its own); "
+                        "changes every result, so use its own --out folder")
     p.add_argument("--networks", default=None, help="comma-separated paper IDs to run (e.g. 2.4,3.7; default all 21)")
     p.add_argument("--imagenet-weights", type=Path, default=None, metavar="FILE",
                    help="torchvision's ImageNet ResNet18 weights (resnet18-f37072fd.pth): adds ImageNet-encoder "
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     selection = None if args.networks is None else tuple(s.strip() for s in args.networks.split(",") if s.strip())
     options = run_options(args, args.out, selection=selection, force=args.force, imagenet_weights=args.imagenet_weights)
     settings = resolve(args.preset, seeds=args.seeds, episodes=args.episodes, imagenet_weights=args.imagenet_weights,
-                       remedies=parse_remedies(args.remedies), conditions=args.conditions)
+                       remedies=parse_remedies(args.remedies), conditions=args.conditions, epochs=args.epochs)
     try:
         outcome = reproduce(settings, options)
     except KeyboardInterrupt:

@@ -11,7 +11,8 @@
 - ``smoke``: seconds to a minute, for tests: a handful of demos, 1-2 epochs, 2 short insertions,
   a fixed ``random`` encoder (no pre-training). Its numbers mean nothing; its files are complete.
 
-A :class:`StudySettings` is a preset with the user's overrides (``--seeds``, ``--episodes``);
+A :class:`StudySettings` is a preset with the user's overrides (``--seeds``, ``--episodes``,
+``--epochs``);
 every field that changes a result enters the task keys (:mod:`pih.study.tasks`).
 """
 
@@ -139,13 +140,15 @@ PRESETS: dict[str, StudySettings] = {
 
 def resolve(preset: str, seeds: int | None = None, episodes: int | None = None,
             imagenet_weights: Path | None = None, remedies: tuple[str, ...] = (),
-            conditions: str = "ideal") -> StudySettings:
+            conditions: str = "ideal", epochs: int | None = None) -> StudySettings:
     """The preset called ``preset`` with the given overrides; :class:`PihError` for an unknown
-    name, or for an ``imagenet_weights`` file that is missing, is not a ResNet18 state dict, or is
-    given to a preset without confounder rows."""
+    name, a bad override, or for an ``imagenet_weights`` file that is missing, is not a ResNet18
+    state dict, or is given to a preset without confounder rows. ``epochs``: the controllers'
+    training epochs (the cosine schedule spans them; the EEf keeps the preset's ``eef_epochs``)."""
     if preset not in PRESETS:
         raise PihError(f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
-    changes: dict = {k: v for k, v in {"seeds": seeds, "episodes": episodes}.items() if v is not None}
+    overrides = {"seeds": seeds, "episodes": episodes, "epochs": epochs}
+    changes: dict = {k: v for k, v in overrides.items() if v is not None}
     if remedies:
         changes["remedies"] = tuple(remedies)
     if conditions != "ideal":
