@@ -14,7 +14,7 @@ import sys
 import traceback
 
 COMMANDS = ("collect", "train", "dagger", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
-            "pretrain", "sweep")
+            "pretrain", "sweep", "compare")
 """Subcommand modules under ``pih.commands``; a command is one module and one entry here (``export_dataset``
 registers ``pih export-dataset``)."""
 

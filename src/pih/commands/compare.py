@@ -1,0 +1,44 @@
+"""``pih compare A B``: two finished studies paired cell by cell (did a change move the results?)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``compare`` and its options."""
+    p = subparsers.add_parser(
+        "compare", help="pair two finished studies' evaluations and report what changed (B - A)",
+        description="Read two study folders' results.json, pair every (network, protocol, training seed, episode) "
+                    "they share from the same initial conditions, and print the paired change B - A in full "
+                    "insertion points per row and pooled (two-stage bootstrap interval, McNemar's exact test), the "
+                    "1-step test losses and how each study's verdicts on the paper's questions moved.",
+    )
+    p.add_argument("a", type=Path, help="study folder A (the baseline)")
+    p.add_argument("b", type=Path, help="study folder B (the change)")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.md", help="also write the Markdown to FILE.md")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the comparison as JSON")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Compare, print the Markdown and one summary line."""
+    from pih.errors import PihError
+    from pih.io import write_json
+    from pih.study.compare import compare_studies, comparison_json, comparison_markdown, load_study
+
+    for path in (args.out, args.json):
+        if path is not None and path.is_dir():
+            raise PihError(f"{path} is a folder; give a file name")
+    comparison = compare_studies(load_study(args.a), load_study(args.b))
+    text = comparison_markdown(comparison)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    if args.json is not None:
+        write_json(args.json, comparison_json(comparison))
+    print(f"compare: {comparison.line()}")
+    return 0

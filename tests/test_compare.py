@@ -1,0 +1,132 @@
+"""``pih compare``: two studies paired cell by cell, on constructed results whose answer is known."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pih.cli import main
+from pih.errors import PihError
+from pih.study import stats
+from pih.study.compare import compare_studies, comparison_json, load_study, protocol_of
+
+EPISODES = 10
+RESET_SEEDS = [1000 + i for i in range(EPISODES)]
+
+
+def _record(full: list[int], hole: str, reset_seeds: list[int] | None = None) -> dict:
+    seeds = RESET_SEEDS if reset_seeds is None else reset_seeds
+    return {"hole": hole, "episodes": [{"episode": i, "seed": seeds[i], "outcome": "full" if f else "force_abort"}
+                                       for i, f in enumerate(full)]}
+
+
+def _study(root: Path, outcomes: dict[tuple[str, str, int], list[int]], epochs: int = 100,
+           verdicts: dict[str, str] | None = None, loss: float = 0.01, reset_seeds: list[int] | None = None) -> Path:
+    """A study folder whose results.json holds ``outcomes``: (row, protocol, seed) -> 0/1 by episode."""
+    networks: dict[tuple[str, int], dict] = {}
+    for (row, protocol, seed), full in outcomes.items():
+        net = networks.setdefault((row, seed), {"row_id": row, "seed": seed, "evals": {},
+                                                "train": {"test_loss_1step": loss * (1 + seed)}})
+        net["evals"][protocol] = _record(full, protocol, reset_seeds)
+    answers = [{"label": label, "scope": "pooled", "verdict": v} for label, v in (verdicts or {}).items()]
+    root.mkdir(parents=True)
+    (root / "results.json").write_text(json.dumps({
+        "settings": {"preset": "paper", "epochs": epochs, "episodes": EPISODES},
+        "networks": list(networks.values()),
+        "reference": {"expert": _record([1] * EPISODES, "random", reset_seeds)},
+        "answers": answers, "timing": {"wall_s": 600.0}}))
+    return root
+
+
+def _rng_outcomes(seed: int, rows=("1.1", "1.4", "2.1"), seeds=(0, 1)) -> dict[tuple[str, str, int], list[int]]:
+    rng = np.random.default_rng(seed)
+    return {(r, "random", s): rng.integers(0, 2, EPISODES).tolist() for r in rows for s in seeds}
+
+
+def test_a_study_against_itself_changes_nothing(tmp_path: Path) -> None:
+    outcomes = _rng_outcomes(0)
+    a = load_study(_study(tmp_path / "a", outcomes, verdicts={"horizon": "contradicted"}))
+    c = compare_studies(a, a, resamples=200)
+    assert c.settings_changed == {}
+    assert c.pooled is not None and (c.pooled.effect, c.pooled.low, c.pooled.high) == (0.0, 0.0, 0.0)
+    assert c.pooled.n == 3 * 2 * EPISODES and c.pooled_rows == ("1.1", "1.4", "2.1")
+    assert [(v.label, v.move) for v in c.verdicts] == [("horizon", "holds")]
+    assert {x.cell for x in c.cells} == {("1.1", "random"), ("1.4", "random"), ("2.1", "random"),
+                                         ("expert", "random")}
+
+
+def test_the_change_is_b_minus_a_cell_by_cell_and_pooled(tmp_path: Path) -> None:
+    a_out = _rng_outcomes(1)
+    b_out = {k: list(v) for k, v in a_out.items()}
+    b_out[("1.4", "random", 1)] = [1] * EPISODES  # B inserts every 1.4 seed-1 episode
+    a = load_study(_study(tmp_path / "a", a_out, verdicts={"horizon": "contradicted", "modality": "undecided"}))
+    b = load_study(_study(tmp_path / "b", b_out, epochs=30, loss=0.02,
+                          verdicts={"horizon": "undecided", "modality": "supported"}))
+    c = compare_studies(a, b, resamples=500)
+    assert c.settings_changed == {"epochs": (100, 30)}
+    gained = EPISODES - sum(a_out[("1.4", "random", 1)])
+    cell = next(x for x in c.cells if x.cell == ("1.4", "random"))
+    assert cell.effect.a_only == gained and cell.effect.b_only == 0
+    assert cell.effect.effect == pytest.approx(100.0 * gained / (2 * EPISODES))
+    assert cell.loss_a == pytest.approx(0.015) and cell.loss_b == pytest.approx(0.03)
+    same = next(x for x in c.cells if x.cell == ("1.1", "random"))
+    assert same.effect.effect == 0.0 and same.effect.a_only == same.effect.b_only == 0
+    assert c.pooled.effect == pytest.approx(100.0 * gained / (3 * 2 * EPISODES))
+    expected = stats.paired_effect(np.stack([np.stack([b_out[(r, "random", s)] for s in (0, 1)]) for r in c.pooled_rows]),
+                                   np.stack([np.stack([a_out[(r, "random", s)] for s in (0, 1)]) for r in c.pooled_rows]),
+                                   500)
+    assert (c.pooled.low, c.pooled.high, c.pooled.p_exact) == (expected.low, expected.high, expected.p_exact)
+    assert {v.label: v.move for v in c.verdicts} == {"horizon": "vanishes", "modality": "appears"}
+    assert c.line().endswith("2 of 2 verdicts moved")
+    assert comparison_json(c)["pooled"]["b_minus_a"]["a_only"] == gained
+
+
+def test_only_the_training_seeds_both_ran_are_paired(tmp_path: Path) -> None:
+    a_out = _rng_outcomes(2, seeds=(0, 1, 2))
+    b_out = {k: v for k, v in a_out.items() if k[2] == 0}
+    c = compare_studies(load_study(_study(tmp_path / "a", a_out)), load_study(_study(tmp_path / "b", b_out)), 100)
+    assert c.pooled.seeds == 1 and c.pooled.n == 3 * EPISODES
+
+
+def test_cells_from_other_initial_conditions_are_not_paired(tmp_path: Path) -> None:
+    outcomes = _rng_outcomes(3)
+    a = load_study(_study(tmp_path / "a", outcomes))
+    other = list(RESET_SEEDS)
+    other[4] += 1
+    b = load_study(_study(tmp_path / "b", outcomes, reset_seeds=other))
+    with pytest.raises(PihError, match="share no paired evaluation .*episode 4 starts from another initial condition"):
+        compare_studies(a, b, resamples=100)
+
+
+def test_rows_and_the_expert_keep_the_papers_protocol() -> None:
+    assert protocol_of("1.1") == "random" and protocol_of("1.2") == "fixed" and protocol_of("3.7@enc-ssl") == "random"
+    assert protocol_of("expert") == "random" and protocol_of("eef") == "fixed"
+
+
+def test_cli_prints_writes_and_summarises(tmp_path: Path, capsys) -> None:
+    outcomes = _rng_outcomes(4)
+    a, b = _study(tmp_path / "a", outcomes), _study(tmp_path / "b", outcomes, epochs=30)
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "c.md"), "--json", str(tmp_path / "c.json")]) == 0
+    printed = capsys.readouterr().out
+    assert "Settings that differ: epochs 100 -> 30" in printed
+    assert printed.strip().splitlines()[-1].startswith("compare: B - A +0.0 points [+0.0, +0.0] over 60 paired")
+    assert (tmp_path / "c.md").read_text() in printed
+    assert json.loads((tmp_path / "c.json").read_text())["settings_changed"] == {"epochs": [100, 30]}
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
+    a = _study(tmp_path / "a", _rng_outcomes(5))
+    assert main(["compare", str(a), str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"pih compare: error: study results {tmp_path / 'missing' / 'results.json'} does not exist"]
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "results.json").write_text("{}")
+    assert main(["compare", str(a), str(tmp_path / "bad")]) == 2
+    assert "is not a pih study's results" in capsys.readouterr().err
+    kept = tmp_path / "kept.md"
+    kept.write_text("earlier")
+    assert main(["compare", str(a), str(tmp_path / "missing"), "--out", str(kept)]) == 2
+    assert kept.read_text() == "earlier"
