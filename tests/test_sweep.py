@@ -60,6 +60,16 @@ def test_the_ideal_condition_reuses_the_presets_own_study() -> None:
     assert noisy["collect"] != sweep_keys["collect"] and noisy["train/1.1_resnet"] != sweep_keys["train/1.1_resnet"]
 
 
+def test_a_sweep_with_fewer_epochs_reuses_the_same_thorough_study() -> None:
+    """``pih sweep --epochs 30``'s ideal study is ``pih reproduce --preset thorough --epochs 30``'s
+    (reused), and differs from the 100-epoch one from the trainings on, not in the collection."""
+    short = build_graph(condition_settings("thorough", "ideal", epochs=30), SWEEP_NETWORKS).keys()
+    study = build_graph(resolve("thorough", epochs=30)).keys()
+    assert all(short[n] == study[n] for n in short)
+    full = build_graph(condition_settings("thorough", "ideal"), SWEEP_NETWORKS).keys()
+    assert short["collect"] == full["collect"] and short["train/1.1_resnet"] != full["train/1.1_resnet"]
+
+
 @pytest.mark.parametrize("text", ["ideal", "ideal,ideal", "ideal,foggy", ""])
 def test_bad_condition_lists_are_refused(text: str) -> None:
     with pytest.raises(PihError, match="condition"):
@@ -73,6 +83,9 @@ def test_cli_bad_conditions_is_one_line_exit_2_and_writes_nothing(tmp_path: Path
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "foggy" in err and "Traceback" not in err
     assert not out.exists()
+    assert main(["sweep", "--preset", "smoke", "--conditions", "ideal,noise", "--epochs", "0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "epochs must be >= 1" in err and not out.exists()
 
 
 def test_every_condition_is_a_study_with_its_realism_recorded(sweep: tuple[Path, dict]) -> None:

@@ -23,6 +23,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--out", type=Path, default=Path("sweep"), help="sweep folder (default sweep/)")
     p.add_argument("--seeds", type=int, default=None, help="training seeds per network (default: the preset's)")
     p.add_argument("--episodes", type=int, default=None, help="insertions per network and seed (default: the preset's)")
+    p.add_argument("--epochs", type=int, default=None, help="controllers' training epochs (default: the preset's)")
     add_run_options(p)
     p.set_defaults(func=run)
     return p
@@ -36,8 +37,8 @@ def run(args: argparse.Namespace) -> int:
     run_options(args, args.out)  # every setting checked before any study starts
     conditions = parse_conditions(args.conditions)
     for name in conditions:
-        condition_settings(args.preset, name, args.seeds, args.episodes)
+        condition_settings(args.preset, name, args.seeds, args.episodes, args.epochs)
     result = run_sweep(args.preset, conditions, args.out, args.seeds, args.episodes,
-                       options=lambda folder: run_options(args, folder))
+                       options=lambda folder: run_options(args, folder), epochs=args.epochs)
     print(f"pih sweep ({args.preset}): {result.line()}")
     return 0

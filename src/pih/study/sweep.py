@@ -77,10 +77,10 @@ def movement(base: str, now: str) -> str:
 
 
 def condition_settings(preset: str, condition: str, seeds: int | None = None,
-                       episodes: int | None = None) -> StudySettings:
+                       episodes: int | None = None, epochs: int | None = None) -> StudySettings:
     """The study of one condition: ``preset`` with the overrides, under ``condition``, without
     confounder or remedy rows."""
-    s = resolve(preset, seeds=seeds, episodes=episodes, conditions=condition)
+    s = resolve(preset, seeds=seeds, episodes=episodes, conditions=condition, epochs=epochs)
     return dataclasses.replace(s, confounders=False, remedies=())
 
 
@@ -128,7 +128,8 @@ class SweepRun:
 
 
 def run_sweep(preset: str, conditions: Sequence[str], root: Path, seeds: int | None = None,
-              episodes: int | None = None, options: Callable[[Path], Any] | None = None) -> SweepRun:
+              episodes: int | None = None, options: Callable[[Path], Any] | None = None,
+              epochs: int | None = None) -> SweepRun:
     """Run (or resume) each condition's study in ``root/<condition>`` and write the sweep's files.
     ``options(folder)``: the :class:`pih.study.pipeline.Options` of one condition's study (executor,
     workers, progress; the selection is the sweep's)."""
@@ -138,7 +139,7 @@ def run_sweep(preset: str, conditions: Sequence[str], root: Path, seeds: int | N
     root = Path(root).resolve()
     results = []
     for name in conditions:
-        s = condition_settings(preset, name, seeds, episodes)
+        s = condition_settings(preset, name, seeds, episodes, epochs)
         opts = dataclasses.replace(options(root / name) if options else Options(root=root / name),
                                    selection=SWEEP_NETWORKS)
         run = reproduce(s, opts)
