@@ -205,13 +205,16 @@ def _loss_cell(c: CellChange) -> str:
 
 
 def _wall(s: float | None) -> str:
+    """A study's wall time as its ``results.json`` has it: the run that wrote the file, so a rerun
+    that reused the cache counts only its own work."""
     return "?" if s is None else f"{s / 60:.1f} min"
 
 
 def comparison_markdown(c: StudyComparison) -> str:
     """The comparison as Markdown: settings changed, the pooled change, each cell, the verdicts."""
     out = ["# Study B against study A (B - A, paired)", "",
-           f"- A: `{c.a.folder}` ({_wall(c.a.wall_s)} wall)", f"- B: `{c.b.folder}` ({_wall(c.b.wall_s)} wall)",
+           f"- A: `{c.a.folder}` (its last run: {_wall(c.a.wall_s)} wall)",
+           f"- B: `{c.b.folder}` (its last run: {_wall(c.b.wall_s)} wall)",
            "- Settings that differ: " + (", ".join(f"{k} {va!r} -> {vb!r}" for k, (va, vb) in c.settings_changed.items())
                                           or "none"), ""]
     if c.pooled is not None:
