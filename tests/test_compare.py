@@ -109,12 +109,13 @@ def test_rows_and_the_expert_keep_the_papers_protocol() -> None:
 def test_cli_prints_writes_and_summarises(tmp_path: Path, capsys) -> None:
     outcomes = _rng_outcomes(4)
     a, b = _study(tmp_path / "a", outcomes), _study(tmp_path / "b", outcomes, epochs=30)
-    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "c.md"), "--json", str(tmp_path / "c.json")]) == 0
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "c.md"), "--json",
+                 str(tmp_path / "new" / "c.json")]) == 0
     printed = capsys.readouterr().out
     assert "Settings that differ: epochs 100 -> 30" in printed
     assert printed.strip().splitlines()[-1].startswith("compare: B - A +0.0 points [+0.0, +0.0] over 60 paired")
     assert (tmp_path / "c.md").read_text() in printed
-    assert json.loads((tmp_path / "c.json").read_text())["settings_changed"] == {"epochs": [100, 30]}
+    assert json.loads((tmp_path / "new" / "c.json").read_text())["settings_changed"] == {"epochs": [100, 30]}
 
 
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:

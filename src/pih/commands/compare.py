@@ -26,7 +26,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def run(args: argparse.Namespace) -> int:
     """Compare, print the Markdown and one summary line."""
     from pih.errors import PihError
-    from pih.io import write_json
+    from pih.io import atomic_path, write_json
     from pih.study.compare import compare_studies, comparison_json, comparison_markdown, load_study
 
     for path in (args.out, args.json):
@@ -35,9 +35,12 @@ def run(args: argparse.Namespace) -> int:
     comparison = compare_studies(load_study(args.a), load_study(args.b))
     text = comparison_markdown(comparison)
     print(text)
+    for path in (args.out, args.json):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(text)
     if args.json is not None:
         write_json(args.json, comparison_json(comparison))
     print(f"compare: {comparison.line()}")
