@@ -61,12 +61,17 @@ def test_second_call_is_a_cache_hit(tiny_weights, monkeypatch):
 
 
 def test_same_seed_same_bytes_in_another_process(tiny_weights, tmp_path):
-    code = ("import sys; from pih.policies import pretrain as pt; "
+    """Same seed, machine and thread count: the same bytes. The other process runs with the thread
+    count the fixture's run recorded (this worker's may have been changed since by other tests'
+    in-process commands, and the child would otherwise inherit their OMP_NUM_THREADS)."""
+    threads = int(pt.read_sidecar(tiny_weights)["torch_threads"])
+    code = (f"import torch; torch.set_num_threads({threads}); from pih.policies import pretrain as pt; "
             f"print(pt.ensure_sim_encoder(seed=0, progress=False, config=pt.PretrainConfig(**{TINY.to_dict()!r})))")
     env = {**os.environ, "PIH_CACHE_DIR": str(tmp_path), "PYTHONHASHSEED": "12345"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     again = pt.Path(out.stdout.strip().splitlines()[-1])
     assert again.parent == tmp_path / "encoders" and again.name == tiny_weights.name
+    assert pt.read_sidecar(again)["torch_threads"] == threads
     assert again.read_bytes() == tiny_weights.read_bytes()
 
 
