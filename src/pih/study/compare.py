@@ -94,13 +94,12 @@ class CellChange:
 def protocol_of(row: str) -> str:
     """The paper's protocol of a row: ``random`` for goal-independent networks and the expert,
     ``fixed`` for ee-based ones (remedy and confounder rows follow their base network)."""
-    from pih.study.paper_table import paper_row
+    from pih.study.questions import Side
 
-    base = row.split("@", 1)[0]
     try:
-        return "random" if paper_row(base).goal_independent else "fixed"
-    except KeyError:
-        return "random" if base == "expert" else "fixed"
+        return Side(row).resolved()[1]
+    except KeyError:  # not a row of Table 2: the expert (hole random) or the EEf (fixed)
+        return "random" if row.split("@", 1)[0] == "expert" else "fixed"
 
 
 @dataclass(frozen=True)
