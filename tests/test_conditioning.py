@@ -77,7 +77,11 @@ def test_the_option_round_trips_through_the_checkpoint_and_the_onnx_export(real_
     obs = {"image": np.repeat(image, 3, axis=0), "ee": np.zeros((3, 3), np.float32),
            "ft": np.array([[0, 0, -2.5, 0, 0, 0], [0, 0, -50, 0, 0, 0], [0, 0, -500, 0, 0, 0]], np.float32)}
     got = policy.select_actions(obs)
-    np.testing.assert_array_equal(got[1], got[2])  # both beyond the range: one reading
+    # both beyond the range: one reading, so one action (each alone: within a batch, identical
+    # rows may be summed in other orders by the CPU's matrix kernels, as AVX2's MKL does)
+    alone = [policy.select_actions({k: v[i:i + 1] for k, v in obs.items()})[0] for i in range(3)]
+    np.testing.assert_array_equal(alone[1], alone[2])
+    assert not np.array_equal(alone[0], alone[1])  # within the range: the reading counts
     onnx = tmp_path / "policy.onnx"
     assert main(["export", "--checkpoint", str(run), "--out", str(onnx)]) == 0
     session = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])

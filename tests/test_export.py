@@ -10,6 +10,7 @@ the refusals, and roll both out closed loop.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import h5py
@@ -266,6 +267,55 @@ def test_int8_export_is_calibrated_on_the_training_data_and_close_to_fp32(traine
     check = recorded_observations(trained["demos"], "test", int8.keys, 64)
     error = action_error(fp32, int8, check)
     assert 0 < error.p99_mm <= INT8_P99_TOLERANCE_MM  # reduced precision: close, not equal
+
+
+def _int8_weight_range(path: Path) -> int:
+    """Largest |int8 weight| over the quantised file's weight initialisers."""
+    import onnx
+    from onnx import numpy_helper
+
+    values = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    assert values, "no int8 weights"
+    return max(int(np.abs(v.astype(np.int32)).max()) for v in values)
+
+
+def test_int8_weight_bits_follow_the_cpus_int8_dot_product(tmp_path: Path) -> None:
+    from pih.quantize import cpu_flags, int8_weight_bits
+
+    assert int8_weight_bits(frozenset({"avx2", "fma"})) == 7  # saturating 16-bit pair sums: 7-bit weights
+    assert int8_weight_bits(frozenset({"avx2", "avx512f", "avx512_vnni"})) == 8
+    assert int8_weight_bits(frozenset({"avx2", "avx_vnni"})) == 8 and int8_weight_bits(frozenset({"amx_int8"})) == 8
+    assert int8_weight_bits(frozenset()) == 7  # unknown CPU: the safe range
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512_vnni\n\nprocessor\t: 1\n")
+    assert cpu_flags(info) == frozenset({"fpu", "sse2", "avx2", "avx512_vnni"})
+    assert cpu_flags(tmp_path / "missing") == frozenset()
+
+
+def test_int8_weights_take_the_bits_the_file_records(trained: dict, tmp_path: Path) -> None:
+    """The export's default is this machine's choice, recorded in the file; the other choice reaches
+    ONNX Runtime too: 7-bit weights stay within [-64, 64], 8-bit ones reach 127 (per-channel min/max)."""
+    from pih.export import OnnxPolicy
+    from pih.quantize import int8_weight_bits, quantize_int8, quantize_policy, recorded_observations
+
+    ours = quantize_policy(trained["onnx"]["resnet+ft-feat"], tmp_path / "ours.onnx", trained["demos"])
+    assert ours.weight_bits == int8_weight_bits() and f"{ours.weight_bits}-bit weights" in ours.line()
+    other_bits = 15 - ours.weight_bits
+    other = tmp_path / "other.onnx"
+    fp32 = OnnxPolicy(trained["onnx"]["resnet+ft-feat"])
+    quantize_int8(trained["onnx"]["resnet+ft-feat"], other, recorded_observations(trained["demos"], "train", fp32.keys, 32),
+                  other_bits)
+    for path, bits in ((ours.out, ours.weight_bits), (other, other_bits)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            metadata = OnnxPolicy(path, threads=1).metadata
+        assert metadata["int8_weight_bits"] == str(bits)
+        saturates = bits == 8 and int8_weight_bits() == 7  # the warning: re-export on this CPU
+        assert any("saturate" in str(w.message) for w in caught) == saturates
+        top = _int8_weight_range(path)
+        assert (top <= 64) if bits == 7 else (top == 127)
+    with pytest.raises(ValueError, match="8 or 7 bits"):
+        quantize_int8(trained["onnx"]["resnet+ft-feat"], tmp_path / "x.onnx", {}, 6)
 
 
 def test_int8_export_without_its_demonstrations_is_one_line_and_writes_nothing(trained: dict, tmp_path: Path,

@@ -177,7 +177,12 @@ def test_optimised_inference_path_equals_eager(batch: int) -> None:
         want, got = encoder(images), fast(images)
     assert name == "onednn-frozen"
     assert got.shape == (batch, 512) and got.dtype == torch.float32
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # fp32 reassociation (frozen batch norm, oneDNN's blocking): measured against the features'
+    # scale, as the path's own start-up check does; 1e-6 to 2e-6 on both the AVX-512 and the AVX2
+    # machine, while an element near zero can differ by 1e-3 of itself
+    scale = float(want.abs().max())
+    assert scale > 1.0
+    assert float((got - want).abs().max()) <= 1e-5 * scale
 
 
 def test_optimised_inference_path_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -272,6 +272,8 @@ class OnnxPolicy:
         """The head's chunk and its execution (metadata ``chunking``; absent: a chunk of 1)."""
         self.precision: str = str(self.metadata.get("precision", "fp32"))
         """``fp32`` (:func:`export`) or ``int8`` (:mod:`pih.quantize`)."""
+        if self.precision == "int8":
+            _warn_if_int8_saturates(self.path, self.metadata)
 
     @property
     def env_config(self) -> dict:
@@ -322,6 +324,16 @@ def _open_session(path: Path, options: Any):
     except Exception as exc:  # noqa: BLE001 - ORT raises its own Fail/InvalidProtobuf for foreign files
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise PihError(f"{path} is not a readable ONNX model ({first[:200]})") from exc
+
+
+def _warn_if_int8_saturates(path: Path, metadata: Mapping[str, Any]) -> None:
+    """Warn when an int8 file with 8-bit weights (files before ``int8_weight_bits``: 8) runs on a
+    CPU whose int8 kernels sum in saturating 16-bit lanes (:func:`pih.quantize.int8_weight_bits`)."""
+    from pih.quantize import int8_weight_bits
+
+    if str(metadata.get("int8_weight_bits", "8")) == "8" and int8_weight_bits() == 7:
+        warnings.warn(f"{path}: int8 weights at 8 bits on a CPU without VNNI, whose int8 kernels may saturate; "
+                      "export it again on this machine (7-bit weights)", RuntimeWarning, stacklevel=3)
 
 
 def _read_metadata(session: Any, path: Path) -> dict[str, Any]:

@@ -9,6 +9,14 @@ its int8 kernels (AMX / VNNI where the CPU has them). The fp32 graph's uint8 ima
 casts and the normalisation stay as they are; only the convolutions, matrix products and their
 neighbours are quantised.
 
+Weights take 8 bits where the CPU has an exact int8 dot product (VNNI or AMX), 7 bits elsewhere
+(ONNX Runtime's ``reduce_range``): without VNNI, x86 int8 kernels sum pairs of uint8 x int8
+products in saturating 16-bit lanes (``vpmaddubsw``), and full-range weights overflow them. On the
+AVX2-only development VM (AMD EPYC, 2026-12-17) full range gave a p99 action error of 0.210 mm on
+the export test's checkpoint, 7 bits 0.154 mm. The choice (:func:`int8_weight_bits`) is the
+exporting machine's, made for the CPU the policy will run on when that is the same one, and is
+recorded in the file's metadata (``int8_weight_bits``).
+
 ``bf16`` is not offered: ONNX Runtime's CPU execution provider has no bfloat16 arithmetic
 kernels (a bf16 graph with compute ops fails to load; onnxruntime issue #28768), so a bf16 ONNX
 file could not run where ``OnnxPolicy`` runs.
@@ -36,6 +44,8 @@ CALIBRATION_SAMPLES = 256
 """Training-split observations the int8 calibration runs (evenly spaced over the split)."""
 CHECK_SAMPLES = 512
 """Test-split observations the action-error check compares."""
+EXACT_INT8_FLAGS: frozenset[str] = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+"""``/proc/cpuinfo`` flags of an x86 int8 dot product that accumulates in 32 bits (no saturation)."""
 INT8_P99_TOLERANCE_MM = 0.2
 """Largest 99th-percentile |int8 - fp32| action error accepted, mm (the radial gap is 0.35 mm,
 one action at most 2 mm)."""
@@ -84,24 +94,49 @@ class _Reader:
         return next(self._batches, None)
 
 
-def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray]) -> None:
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU's feature flags from ``cpuinfo`` (Linux); empty where it cannot be read."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def int8_weight_bits(flags: frozenset[str] | None = None) -> int:
+    """8 where the CPU has an exact int8 dot product (:data:`EXACT_INT8_FLAGS`), else 7 (ONNX
+    Runtime's ``reduce_range``, which keeps the saturating 16-bit pair sums in range); ``flags``
+    default to this machine's (:func:`cpu_flags`; unknown counts as no VNNI)."""
+    flags = cpu_flags() if flags is None else flags
+    return 8 if flags & EXACT_INT8_FLAGS else 7
+
+
+def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weight_bits: int | None = None) -> None:
     """Write the int8 QDQ model of ``fp32_path`` to ``out`` (the caller makes it atomic), its
-    metadata kept with ``precision`` set to ``int8``."""
+    metadata kept with ``precision`` set to ``int8`` and ``int8_weight_bits`` to the weights'
+    range (``weight_bits``: 8 or 7; default :func:`int8_weight_bits` of this machine)."""
     import tempfile
 
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    bits = int8_weight_bits() if weight_bits is None else weight_bits
+    if bits not in (7, 8):
+        raise ValueError(f"int8 weights take 8 or 7 bits, not {bits}")
     with tempfile.TemporaryDirectory(prefix="pih-quant-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
         quantize_static(str(prepared), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
-                        per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
+                        per_channel=True, reduce_range=bits == 7, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
                         calibrate_method=CalibrationMethod.MinMax)
     model = onnx.load(str(out))
     meta = {p.key: p.value for p in onnx.load(str(fp32_path)).metadata_props}
     meta["precision"] = "int8"
+    meta["int8_weight_bits"] = str(bits)
     onnx.helper.set_model_props(model, meta)
     onnx.save(model, str(out))
 
@@ -124,10 +159,12 @@ class QuantSummary:
     file_bytes: int
     error: ActionError
     seconds: float
+    weight_bits: int = 8
 
     def line(self) -> str:
         e = self.error
-        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB; action error against fp32 over "
+        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB, {self.weight_bits}-bit weights; "
+                f"action error against fp32 over "
                 f"{e.samples} test-split observations: max {e.max_mm:.3f} mm, p99 {e.p99_mm:.3f} mm, "
                 f"mean {e.mean_mm:.4f} mm ({self.seconds:.1f} s)")
 
@@ -144,10 +181,11 @@ def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
     keys = reference.keys
     calibration = recorded_observations(data, "train", keys, CALIBRATION_SAMPLES)
     check = recorded_observations(data, "test", keys, CHECK_SAMPLES)
+    bits = int8_weight_bits()
     with atomic_path(out) as tmp:
-        quantize_int8(fp32_path, tmp, calibration)
+        quantize_int8(fp32_path, tmp, calibration, bits)
         error = action_error(reference, OnnxPolicy(tmp), check)
         if not error.p99_mm <= INT8_P99_TOLERANCE_MM:
             raise PihError(f"int8 export disagrees with fp32: p99 action error {error.p99_mm:.3f} mm > "
                            f"{INT8_P99_TOLERANCE_MM} mm on {error.samples} test-split observations; keep fp32")
-    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start)
+    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start, bits)
