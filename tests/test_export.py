@@ -280,7 +280,8 @@ def _int8_weight_range(path: Path) -> int:
 
 
 def test_int8_weight_bits_follow_the_cpus_int8_dot_product(tmp_path: Path) -> None:
-    from pih.quantize import cpu_flags, int8_weight_bits
+    from pih.cpu import cpu_flags
+    from pih.quantize import int8_weight_bits
 
     assert int8_weight_bits(frozenset({"avx2", "fma"})) == 7  # saturating 16-bit pair sums: 7-bit weights
     assert int8_weight_bits(frozenset({"avx2", "avx512f", "avx512_vnni"})) == 8

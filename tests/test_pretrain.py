@@ -111,6 +111,24 @@ def test_cache_key_depends_on_config_and_seed():
     assert pt.scene_fingerprint(other_camera) != pt.scene_fingerprint() == pt.scene_fingerprint(EnvConfig())
 
 
+def test_bf16_follows_the_cpu_and_enters_the_key(monkeypatch, tmp_path):
+    """The default arithmetic is the CPU's (bf16 autocast only with bf16 in hardware: 20x slower
+    than fp32 on an AVX2 CPU); the resolved choice is the config's, so an encoder pre-trained in
+    bf16 is never taken for an fp32 one (another key, another file)."""
+    import pih.cpu
+
+    from pih.cpu import cpu_flags, native_bf16
+
+    assert native_bf16(frozenset({"avx2", "avx512f", "amx_bf16"})) and native_bf16(frozenset({"avx512_bf16"}))
+    assert not native_bf16(frozenset({"avx2", "avx512f", "avx512_vnni"})) and not native_bf16(frozenset())
+    assert pt.PretrainConfig().bf16 is native_bf16(cpu_flags())
+    for hardware in (True, False):
+        monkeypatch.setattr(pih.cpu, "native_bf16", lambda flags=None, answer=hardware: answer)
+        assert pt.PretrainConfig().bf16 is hardware and pt.PretrainConfig().to_dict()["bf16"] is hardware
+        assert pt.PretrainConfig(bf16=not hardware).bf16 is (not hardware)  # an explicit choice stays
+    assert pt.cache_key(dataclasses.replace(TINY, bf16=True), 0) != pt.cache_key(dataclasses.replace(TINY, bf16=False), 0)
+
+
 def test_a_randomised_condition_has_its_own_encoder_and_the_others_share_the_ideal_one():
     from pih.envs.conditions import env_config_for
 

@@ -44,8 +44,6 @@ CALIBRATION_SAMPLES = 256
 """Training-split observations the int8 calibration runs (evenly spaced over the split)."""
 CHECK_SAMPLES = 512
 """Test-split observations the action-error check compares."""
-EXACT_INT8_FLAGS: frozenset[str] = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
-"""``/proc/cpuinfo`` flags of an x86 int8 dot product that accumulates in 32 bits (no saturation)."""
 INT8_P99_TOLERANCE_MM = 0.2
 """Largest 99th-percentile |int8 - fp32| action error accepted, mm (the radial gap is 0.35 mm,
 one action at most 2 mm)."""
@@ -94,24 +92,13 @@ class _Reader:
         return next(self._batches, None)
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU's feature flags from ``cpuinfo`` (Linux); empty where it cannot be read."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
-
-
 def int8_weight_bits(flags: frozenset[str] | None = None) -> int:
-    """8 where the CPU has an exact int8 dot product (:data:`EXACT_INT8_FLAGS`), else 7 (ONNX
+    """8 where the CPU has an exact int8 dot product (:func:`pih.cpu.exact_int8_dot`), else 7 (ONNX
     Runtime's ``reduce_range``, which keeps the saturating 16-bit pair sums in range); ``flags``
-    default to this machine's (:func:`cpu_flags`; unknown counts as no VNNI)."""
-    flags = cpu_flags() if flags is None else flags
-    return 8 if flags & EXACT_INT8_FLAGS else 7
+    default to this machine's (unknown counts as no VNNI)."""
+    from pih.cpu import exact_int8_dot
+
+    return 8 if exact_int8_dot(flags) else 7
 
 
 def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weight_bits: int | None = None) -> None:

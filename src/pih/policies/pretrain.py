@@ -104,8 +104,11 @@ class PretrainConfig:
     """AdamW weight decay."""
     warmup_fraction: float = 0.05
     """Fraction of all steps spent warming the learning rate up from zero."""
-    bf16: bool = True
-    """Train under CPU bfloat16 autocast (weights stay fp32; about 1.3x faster on CPU)."""
+    bf16: bool | None = None
+    """Train under CPU bfloat16 autocast (weights stay fp32). None (the default) resolves to
+    :func:`pih.cpu.native_bf16`: bf16 where the CPU computes it in hardware (1.3x fp32's step on
+    the AMX development VM), fp32 elsewhere (bf16 autocast was 20x slower on an AVX2-only CPU). The
+    resolved value is the config's, so it enters the cache key and the sidecar."""
     peg_offset_half: float = 0.030
     """Half side of the square of lateral peg-tip offsets from the hole centre, m (start square + margin)."""
     max_height: float = 0.030
@@ -120,6 +123,10 @@ class PretrainConfig:
     """Fraction of poses inside the hole (the rest are in free air)."""
 
     def __post_init__(self) -> None:
+        if self.bf16 is None:
+            from pih.cpu import native_bf16
+
+            object.__setattr__(self, "bf16", native_bf16())
         checks = [
             (self.images > 0, "images must be positive"),
             (self.heldout_images > 0, "heldout_images must be positive"),

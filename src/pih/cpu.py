@@ -1,0 +1,42 @@
+"""What this machine's CPU can do, for the choices that depend on it (one place).
+
+The arithmetic a path should use differs by CPU: on the Sapphire Rapids development VM (AVX-512,
+AMX) bf16 autocast made the ``sim`` pre-training step 1.3x faster than fp32, while on the AVX2-only
+AMD EPYC VM (2026-12-17) the same ResNet18 step under bf16 autocast took 66 s against 3.3 s in
+fp32 (oneDNN has no bf16 kernels there, 20x slower); int8 dot products accumulate exactly in 32
+bits with VNNI or AMX and in saturating 16-bit pair sums without them. Linux reports the features
+in ``/proc/cpuinfo``; elsewhere nothing is known and every choice takes its safe side.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+NATIVE_BF16_FLAGS: frozenset[str] = frozenset({"avx512_bf16", "amx_bf16"})
+"""``/proc/cpuinfo`` flags of bf16 arithmetic in hardware (oneDNN's bf16 kernels run on them)."""
+EXACT_INT8_FLAGS: frozenset[str] = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+"""``/proc/cpuinfo`` flags of an x86 int8 dot product that accumulates in 32 bits (no saturation)."""
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU's feature flags from ``cpuinfo`` (Linux; the first processor's); empty where it cannot be read."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def native_bf16(flags: frozenset[str] | None = None) -> bool:
+    """True where the CPU computes bf16 in hardware (:data:`NATIVE_BF16_FLAGS`), so bf16 autocast
+    pays; ``flags`` default to this machine's (:func:`cpu_flags`)."""
+    return bool((cpu_flags() if flags is None else flags) & NATIVE_BF16_FLAGS)
+
+
+def exact_int8_dot(flags: frozenset[str] | None = None) -> bool:
+    """True where int8 dot products accumulate in 32 bits (:data:`EXACT_INT8_FLAGS`); ``flags``
+    default to this machine's (:func:`cpu_flags`)."""
+    return bool((cpu_flags() if flags is None else flags) & EXACT_INT8_FLAGS)
