@@ -17,6 +17,12 @@ def test_doctor_reports_a_working_render_versions_and_caches(capsys: pytest.Capt
     assert "test render ok" in out
     for needle in ("mujoco", "torch", "gymnasium", "threads", "CUDA", "cache"):
         assert needle in out, needle
+    from pih.cpu import describe, native_bf16
+    from pih.quantize import int8_weight_bits
+
+    cpu = next(line for line in out.splitlines() if line.startswith("cpu "))
+    assert describe() in cpu and f"{int8_weight_bits()}-bit weights" in cpu  # the choices this CPU makes
+    assert ("pre-training under bf16 autocast" if native_bf16() else "pre-training in fp32") in cpu
     assert os.environ["PIH_CACHE_DIR"] in out
 
 

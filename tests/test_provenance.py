@@ -28,7 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 VERSIONS = {"pih_version": pih.__version__, "mujoco_version": mujoco.__version__, "torch_version": torch.__version__}
 
 
-def _check(record: dict, *, torch_needed: bool = True) -> None:
+def _check(record: dict, *, torch_needed: bool = True, cpu_needed: bool = True) -> None:
     """``record`` (a provenance dict) names this code and these package versions."""
     for key, value in VERSIONS.items():
         if key == "torch_version" and not torch_needed:
@@ -36,6 +36,10 @@ def _check(record: dict, *, torch_needed: bool = True) -> None:
         assert record.get(key) == value, f"{key}: {record.get(key)!r} != {value!r}"
     assert "git_commit" in record
     assert record["git_commit"] == git_commit()
+    if cpu_needed:  # a demonstration file records the physics' versions only
+        from pih.cpu import describe
+
+        assert record["cpu"] == describe()  # whose kernels made the numbers
 
 
 def _head() -> str | None:
@@ -84,7 +88,7 @@ def test_demonstration_file_records_settings_seed_versions_and_commit(demos: Pat
     assert "press_depth" in json.loads(attrs["expert_config"])
     assert attrs.get("git_commit") == git_commit()  # absent only outside a git checkout
     # collection runs MuJoCo, not torch: the file names the versions of what produced it
-    _check({**attrs, "git_commit": attrs.get("git_commit")}, torch_needed=False)
+    _check({**attrs, "git_commit": attrs.get("git_commit")}, torch_needed=False, cpu_needed=False)
 
 
 def test_run_folder_config_records_config_seed_dataset_versions_and_commit(run: Path) -> None:

@@ -40,3 +40,31 @@ def exact_int8_dot(flags: frozenset[str] | None = None) -> bool:
     """True where int8 dot products accumulate in 32 bits (:data:`EXACT_INT8_FLAGS`); ``flags``
     default to this machine's (:func:`cpu_flags`)."""
     return bool((cpu_flags() if flags is None else flags) & EXACT_INT8_FLAGS)
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+    """The CPU's model name from ``cpuinfo`` (Linux), or None."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def vector_class(flags: frozenset[str] | None = None) -> str:
+    """The widest x86 vector extension the CPU has: ``AMX``, ``AVX-512``, ``AVX2`` or ``other``
+    (what the BLAS and oneDNN kernels, and so the last bits of every float result, depend on)."""
+    flags = cpu_flags() if flags is None else flags
+    for name, flag in (("AMX", "amx_tile"), ("AVX-512", "avx512f"), ("AVX2", "avx2")):
+        if flag in flags:
+            return name
+    return "other"
+
+
+def describe(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """``"<model name>, <vector class>"`` of this machine's CPU, for provenance records."""
+    flags = cpu_flags(cpuinfo)
+    return f"{cpu_model(cpuinfo) or 'unknown CPU'}, {vector_class(flags) if flags else 'unknown vector class'}"

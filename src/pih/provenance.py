@@ -59,11 +59,13 @@ def torch_version() -> str | None:
 
 def provenance(include_torch: bool = True) -> dict:
     """Versions and origin to record beside every artefact: ``pih_version``, ``mujoco_version``,
-    ``git_commit`` (None outside a git checkout), ``python``, ``machine`` and, unless
+    ``git_commit`` (None outside a git checkout), ``python``, ``machine``, ``cpu`` (model and
+    vector class, :func:`pih.cpu.describe`: float results' last bits depend on it) and, unless
     ``include_torch`` is off, ``torch_version`` (found without importing torch)."""
     import mujoco
 
     import pih
+    from pih.cpu import describe
 
     info = {
         "pih_version": pih.__version__,
@@ -71,6 +73,7 @@ def provenance(include_torch: bool = True) -> dict:
         "git_commit": git_commit(),
         "python": platform.python_version(),
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "cpu": describe(),
     }
     if include_torch:
         info["torch_version"] = torch_version()

@@ -66,7 +66,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"torch       {torch.__version__}, {torch.get_num_threads()} threads, {cuda}")
     except ImportError:
         print("torch       not installed")
-    print(f"cpu         {os.cpu_count()} cores")
+    from pih.cpu import describe, native_bf16
+    from pih.quantize import int8_weight_bits
+
+    print(f"cpu         {os.cpu_count()} cores, {describe()}; bf16 in hardware: "
+          f"{'yes (pre-training under bf16 autocast)' if native_bf16() else 'no (pre-training in fp32)'}; "
+          f"int8 exports: {int8_weight_bits()}-bit weights")
     root = cache_dir()
     print(f"cache       {root} ({_size(root) / 1e6:.1f} MB)")
     for sub in sorted(p for p in root.iterdir() if p.is_dir()):
