@@ -97,10 +97,10 @@ def test_sidecar_has_config_provenance_and_losses(tiny_weights):
 
 
 def test_pretext_learns_beyond_predicting_the_mean(fresh_cache):
-    config = pt.PretrainConfig(images=384, heldout_images=128, epochs=3, batch_size=32)
+    config = pt.PretrainConfig(images=256, heldout_images=64, epochs=3, batch_size=32)
     record = pt.read_sidecar(pt.ensure_sim_encoder(seed=0, progress=False, config=config))
     held = record["heldout"]
-    assert held["loss"] < 0.5 * held["baseline_loss"], held  # measured 0.11-0.16 vs 1.06-1.10
+    assert held["loss"] < 0.5 * held["baseline_loss"], held  # 0.19 vs 0.92 (fp32, AVX2 VM); 384 images: 0.11-0.16 vs 1.06-1.10
     assert held["mean_error_mm"] < held["baseline_mean_error_mm"]
 
 

@@ -61,11 +61,19 @@ class ImageEncoder(nn.Module):
     """ResNet18 trunk: uint8 image ``(B, H, W, 3)`` RGB -> feature ``(B, 512)`` float32.
 
     ``H = W = 60`` in this project (the final feature map is then 2x2 before the average pool).
+    ``initialise=False`` leaves the trunk's weights unset (uninitialised memory, no draws from the
+    global RNG) for a caller that loads every one of them strictly next: torchvision's random
+    initialisation of the 11M weights is 0.25 s a load on the AVX2 VM, paid by every evaluation.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, initialise: bool = True) -> None:
         super().__init__()
-        trunk = torchvision.models.resnet18(weights=None)
+        if initialise:
+            trunk = torchvision.models.resnet18(weights=None)
+        else:
+            with torch.device("meta"):
+                trunk = torchvision.models.resnet18(weights=None)
+            trunk = trunk.to_empty(device="cpu")
         trunk.fc = nn.Identity()
         self.trunk = trunk
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -89,8 +97,8 @@ class EncoderWeights:
         """A new :class:`ImageEncoder` holding these weights, in eval mode."""
         if self.path is None:
             return random_encoder(RANDOM_INIT_SEED)
-        encoder = ImageEncoder()
-        load_trunk_weights(encoder, read_state_dict(self.path))
+        encoder = ImageEncoder(initialise=False)
+        load_trunk_weights(encoder, read_state_dict(self.path))  # strict: every weight set
         return encoder.eval()
 
 

@@ -33,9 +33,10 @@ MODEL_FILE = "model.safetensors"
 
 
 def build_module(spec: ControllerSpec, hidden: int, net: ControllerNet | None = None,
-                 input_conditioning: str = "none", chunk: int = 1) -> PolicyModule:
-    """An untrained :class:`PolicyModule` for ``spec`` (or around ``net``), in eval mode."""
-    encoder = ImageEncoder() if spec.image else None
+                 input_conditioning: str = "none", chunk: int = 1, initialise: bool = True) -> PolicyModule:
+    """An untrained :class:`PolicyModule` for ``spec`` (or around ``net``), in eval mode;
+    ``initialise=False`` leaves the encoder's weights unset for a strict load next."""
+    encoder = ImageEncoder(initialise) if spec.image else None
     net = net if net is not None else ControllerNet(spec, hidden, input_conditioning, chunk)
     return PolicyModule(spec, encoder, net).eval()
 
@@ -69,8 +70,8 @@ class Policy:
                            "`pih train --out DIR` (or `pih reproduce`, under OUT/runs/)")
         config = read_json(run_dir / CONFIG_FILE, what="checkpoint config")
         spec, hidden, conditioning, chunking = _parse_config(config, run_dir)
-        module = build_module(spec, hidden, input_conditioning=conditioning, chunk=chunking.size)
-        _load_into(module, run_dir, config.get("encoder") or {})
+        module = build_module(spec, hidden, input_conditioning=conditioning, chunk=chunking.size, initialise=False)
+        _load_into(module, run_dir, config.get("encoder") or {})  # strict: every weight set
         # The camera image arrives channels-last (B, H, W, 3); keeping the weights in the same
         # memory format spares oneDNN a reorder per convolution per call (~1.8x at batch 1,
         # identical actions).
