@@ -5,9 +5,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 # One pytest worker per core (at most 4), each test file whole on one worker so its module
-# fixtures are built once: 7 min 24 s against 11 min 12 s serial on the 2-core VM.
-# `make test TEST_PARALLEL=` runs it serially.
-TEST_PARALLEL ?= -n auto --maxprocesses 4 --dist loadfile
+# fixtures are built once, the longest files first (tests/conftest.py's LONGEST_FIRST): 7 min 24 s
+# against 11 min 12 s serial on the 2-core AMX VM; 15 min 22 s on the 2-core AVX2 VM before the
+# longest-first order. `make test TEST_PARALLEL=` runs it serially.
+TEST_PARALLEL ?= -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 .PHONY: venv test reproduce bench bench-quick clean
 

@@ -11,6 +11,19 @@ import pytest
 import pih  # noqa: F401  (first: picks the headless GL backend before any test imports MuJoCo)
 
 
+LONGEST_FIRST = ("test_reproduce.py", "test_crash_train.py", "test_sweep.py", "test_pretrain.py",
+                 "test_pretrain_ssl.py", "test_bad_input.py", "test_remedies.py")
+"""Test files that run longest, longest first (seconds on the AVX2 VM, 2026-12-17: about 620, 200,
+150, 130, 100, 80 and 75). `make test` hands whole files to its workers in collection order
+(``--dist loadfile --no-loadscope-reorder``): started first, the longest file no longer runs alone
+at the end while the other core idles. The order decides only the schedule, never a result."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
     os.environ["PIH_CACHE_DIR"] = str(tmp_path_factory.mktemp("pih-cache"))
