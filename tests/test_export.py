@@ -301,7 +301,7 @@ def test_int8_weights_take_the_bits_the_file_records(trained: dict, tmp_path: Pa
 
     ours = quantize_policy(trained["onnx"]["resnet+ft-feat"], tmp_path / "ours.onnx", trained["demos"])
     assert ours.weight_bits == int8_weight_bits() and f"{ours.weight_bits}-bit weights" in ours.line()
-    other_bits = 15 - ours.weight_bits
+    other_bits = {7: 8, 8: 7}[ours.weight_bits]
     other = tmp_path / "other.onnx"
     fp32 = OnnxPolicy(trained["onnx"]["resnet+ft-feat"])
     quantize_int8(trained["onnx"]["resnet+ft-feat"], other, recorded_observations(trained["demos"], "train", fp32.keys, 32),

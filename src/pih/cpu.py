@@ -10,6 +10,7 @@ in ``/proc/cpuinfo``; elsewhere nothing is known and every choice takes its safe
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 NATIVE_BF16_FLAGS: frozenset[str] = frozenset({"avx512_bf16", "amx_bf16"})
@@ -18,16 +19,37 @@ EXACT_INT8_FLAGS: frozenset[str] = frozenset({"avx512_vnni", "avx_vnni", "amx_in
 """``/proc/cpuinfo`` flags of an x86 int8 dot product that accumulates in 32 bits (no saturation)."""
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU's feature flags from ``cpuinfo`` (Linux; the first processor's); empty where it cannot be read."""
+CPUINFO = Path("/proc/cpuinfo")
+
+
+@functools.lru_cache(maxsize=1)
+def _machine_cpuinfo() -> str | None:
+    """This machine's ``/proc/cpuinfo``, read once per process (it does not change under it)."""
+    return _read(CPUINFO)
+
+
+def _read(cpuinfo: Path) -> str | None:
     try:
-        text = cpuinfo.read_text()
+        return cpuinfo.read_text()
     except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
+        return None
+
+
+def _field(text: str | None, name: str) -> str | None:
+    """The first processor's ``name`` field of a cpuinfo text, or None."""
+    for line in (text or "").splitlines():
+        if line.startswith(name):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def _text(cpuinfo: Path) -> str | None:
+    return _machine_cpuinfo() if cpuinfo == CPUINFO else _read(cpuinfo)
+
+
+def cpu_flags(cpuinfo: Path = CPUINFO) -> frozenset[str]:
+    """The CPU's feature flags from ``cpuinfo`` (Linux; the first processor's); empty where it cannot be read."""
+    return frozenset((_field(_text(cpuinfo), "flags") or "").split())
 
 
 def native_bf16(flags: frozenset[str] | None = None) -> bool:
@@ -42,16 +64,9 @@ def exact_int8_dot(flags: frozenset[str] | None = None) -> bool:
     return bool((cpu_flags() if flags is None else flags) & EXACT_INT8_FLAGS)
 
 
-def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+def cpu_model(cpuinfo: Path = CPUINFO) -> str | None:
     """The CPU's model name from ``cpuinfo`` (Linux), or None."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return None
-    for line in text.splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return None
+    return _field(_text(cpuinfo), "model name")
 
 
 def vector_class(flags: frozenset[str] | None = None) -> str:
@@ -64,7 +79,7 @@ def vector_class(flags: frozenset[str] | None = None) -> str:
     return "other"
 
 
-def describe(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+def describe(cpuinfo: Path = CPUINFO) -> str:
     """``"<model name>, <vector class>"`` of this machine's CPU, for provenance records."""
     flags = cpu_flags(cpuinfo)
     return f"{cpu_model(cpuinfo) or 'unknown CPU'}, {vector_class(flags) if flags else 'unknown vector class'}"
