@@ -7,9 +7,9 @@ import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
-from torchvision.models import resnet18
 
 from common import Figure
+from pih.policies.resnet import resnet18
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:

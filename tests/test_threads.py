@@ -42,6 +42,62 @@ def test_limit_threads_sets_torch_and_the_pools_started_later(monkeypatch: pytes
         torch.set_num_threads(saved)
 
 
+def test_thread_limit_puts_the_environment_and_torch_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with threads.thread_limit(1):
+            assert torch.get_num_threads() == 1
+            assert [os.environ.get(v) for v in threads.THREAD_ENV] == ["1", "1", "1"]
+        assert torch.get_num_threads() == 2
+        assert "OMP_NUM_THREADS" not in os.environ and "OPENBLAS_NUM_THREADS" not in os.environ
+        assert os.environ["MKL_NUM_THREADS"] == "3"
+        with pytest.raises(RuntimeError), threads.thread_limit(1):  # put back on an error too
+            raise RuntimeError("task failed")
+        assert torch.get_num_threads() == 2 and "OMP_NUM_THREADS" not in os.environ
+        with threads.thread_limit(None):  # None: nothing is touched
+            assert torch.get_num_threads() == 2 and "OMP_NUM_THREADS" not in os.environ
+    finally:
+        torch.set_num_threads(saved)
+
+
+def test_a_block_that_imports_torch_leaves_it_the_default_of_the_restored_environment() -> None:
+    """A process whose first torch import happens inside the limit (an in-process evaluation
+    loading its policy) does not keep the block's single thread for its later work."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys\n"
+            "for v in ('OMP_NUM_THREADS', 'MKL_NUM_THREADS', 'OPENBLAS_NUM_THREADS'): os.environ.pop(v, None)\n"
+            "import pih.threads as t\n"
+            "assert 'torch' not in sys.modules\n"
+            "with t.thread_limit(1):\n"
+            "    import torch\n"
+            "    inside = torch.get_num_threads()\n"
+            "print(inside, torch.get_num_threads(), t.available_cores(), os.environ.get('OMP_NUM_THREADS'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-1500:]
+    inside, after, cores, env = out.stdout.split()
+    assert inside == "1" and after == cores and env == "None"
+
+
+def test_an_in_process_evaluation_leaves_the_callers_threads_as_they_were(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pih.evaluate import EvalSettings, ExpertSource, evaluate
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        record = evaluate(ExpertSource(), EvalSettings(episodes=1, batch=1, max_steps=20), workers=1)
+        assert len(record["episodes"]) == 1
+        assert torch.get_num_threads() == 2 and "OMP_NUM_THREADS" not in os.environ
+    finally:
+        torch.set_num_threads(saved)
+
+
 def _calls(tree: ast.AST, names: set[str]) -> list[str]:
     found = []
     for node in ast.walk(tree):

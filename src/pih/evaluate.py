@@ -41,7 +41,7 @@ import numpy as np
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.pool import PROCESS_POOL
 from pih.errors import PihError
-from pih.threads import SMALL_NETWORK_THREADS, limit_threads  # noqa: F401  (limit_threads: re-exported)
+from pih.threads import SMALL_NETWORK_THREADS, limit_threads, thread_limit  # noqa: F401  (limit_threads: re-exported)
 
 if TYPE_CHECKING:
     from pih.envs.peg_in_hole import EnvConfig
@@ -650,21 +650,12 @@ def _spawn_pool(workers: int, source: PolicySource) -> ProcessPoolExecutor:
 
 def _run_in_process(source: PolicySource, env_config: EnvConfig, settings: EvalSettings,
                     video_dir: Path | None, tick: Callable[[int], None]) -> list[EpisodeRecord]:
-    saved = _torch_threads()
-    limit_threads(SMALL_NETWORK_THREADS)
-    try:
+    with thread_limit(SMALL_NETWORK_THREADS):
         policy = source.load()
         records: list[EpisodeRecord] = []
         for chunk in chunks(settings.episodes, settings.batch):
             records += run_chunk(policy, env_config, list(chunk), settings, video_dir, lambda r: tick(1))
         return records
-    finally:
-        if saved is not None:
-            limit_threads(saved)
-
-
-def _torch_threads() -> int | None:
-    return sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
 
 
 def _run_in_pool(source: PolicySource, env_config: EnvConfig, settings: EvalSettings, workers: int,

@@ -8,8 +8,11 @@
 Every thread count of the project comes from here: :data:`SMALL_NETWORK_THREADS` (frozen-encoder
 training, evaluation workers, the study's ordinary tasks), :func:`parallel_workers` (processes
 of ``pih eval`` and ``pih reproduce``), :func:`task_cores` (an exclusive study task gets every
-worker's core), :func:`deployment_threads` (a deployed policy) and :func:`limit_threads`, which
-applies a count to torch and to the BLAS/OpenMP pools a process starts later.
+worker's core), :func:`deployment_threads` (a deployed policy). Two functions apply a count to
+torch and to the BLAS/OpenMP pools a process starts later: :func:`limit_threads` for the rest
+of a process that does only that work (a pool worker's initialiser), :func:`thread_limit` for one
+block of work in a process that goes on to other work (an in-process evaluation, a study task, a
+CLI command called as a function), which puts torch's count and the environment back after it.
 """
 
 from __future__ import annotations
@@ -71,9 +74,44 @@ def training_threads(finetune: bool) -> int | None:
     return None if finetune else SMALL_NETWORK_THREADS
 
 
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+"""The environment variables that size the BLAS/OpenMP pools a process (or its children) starts."""
+
+
 def limit_threads(n: int) -> None:
-    """Use ``n`` threads for torch (if imported) and for BLAS/OpenMP pools started later."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    """Use ``n`` threads for torch (if imported) and for BLAS/OpenMP pools started later, for the
+    rest of this process and in the processes it starts (the variables stay set)."""
+    for var in THREAD_ENV:
         os.environ[var] = str(n)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(n)
+
+
+@contextlib.contextmanager
+def thread_limit(n: int | None) -> Iterator[None]:
+    """Run the block as :func:`limit_threads` would (None: leave everything as it is), then put the
+    environment variables (set, or absent) and torch's thread count back as they were.
+
+    When the block is what imports torch, torch is left with the count it would have taken at
+    import from the restored environment (``OMP_NUM_THREADS`` when set, else every core this
+    process may use), not the block's ``n``.
+    """
+    if n is None:
+        yield
+        return
+    saved_env = {var: os.environ.get(var) for var in THREAD_ENV}
+    saved_torch = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+    limit_threads(n)
+    try:
+        yield
+    finally:
+        for var, value in saved_env.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+        if "torch" in sys.modules:
+            if saved_torch is None:
+                omp = saved_env["OMP_NUM_THREADS"]
+                saved_torch = int(omp) if omp and omp.isdigit() and int(omp) > 0 else available_cores()
+            sys.modules["torch"].set_num_threads(saved_torch)

@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the DAgger loop; print one line per round and a summary line; exit status 0."""
-    from pih.commands.train import config_from_args, feature_threads, set_threads
+    from pih.commands.train import config_from_args, feature_threads, training_thread_limit
     from pih.dagger import DaggerConfig, run_dagger
     from pih.threads import available_cores
     from pih.train import train
@@ -39,10 +39,10 @@ def run(args: argparse.Namespace) -> int:
     tc = config_from_args(argparse.Namespace(**{**vars(args), "out": args.out / "round_0"}))
     cfg = DaggerConfig(train=tc, out=args.out, rounds=args.rounds, episodes=args.episodes, beta=args.beta,
                        beta_decay=args.beta_decay, hole=args.hole, seed=args.rollout_seed)
-    set_threads(args)
     threads = feature_threads(args)
-    record = run_dagger(cfg, workers=args.workers or available_cores(), progress=not args.quiet,
-                        train_fn=lambda c, progress: train(c, progress=progress, feature_threads=threads))
+    with training_thread_limit(args):
+        record = run_dagger(cfg, workers=args.workers or available_cores(), progress=not args.quiet,
+                            train_fn=lambda c, progress: train(c, progress=progress, feature_threads=threads))
     for r in record["rounds"]:
         counts = ", ".join(f"{k} {v}" for k, v in r["rollout_outcomes"].items() if v) or "demos only"
         print(f"round {r['round']}: beta {r['beta']:.3g}, rollouts {counts}; "

@@ -114,17 +114,18 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
                        force=getattr(args, "force", False), encoder_store=args.encoder_store, **given)
 
 
-def set_threads(args: argparse.Namespace) -> None:
-    import torch  # noqa: F401  (imported first, so limit_threads reaches its pool)
+def training_thread_limit(args: argparse.Namespace):
+    """The training's thread count (``--threads``, else :func:`pih.threads.training_threads`) as a
+    context manager for the command's work; the caller's count and environment come back after it."""
+    import torch  # noqa: F401  (imported first, so the limit reaches its pool)
 
     from pih.errors import PihError
-    from pih.threads import limit_threads, training_threads
+    from pih.threads import thread_limit, training_threads
 
     threads = args.threads if args.threads is not None else training_threads(getattr(args, "finetune", False))
-    if threads is not None:
-        if threads < 1:
-            raise PihError("--threads must be >= 1")
-        limit_threads(threads)
+    if threads is not None and threads < 1:
+        raise PihError("--threads must be >= 1")
+    return thread_limit(threads)
 
 
 def feature_threads(args: argparse.Namespace) -> int | None:
@@ -153,8 +154,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if args.conditions is not None:
         check_data_conditions(cfg.data, args.conditions)
-    set_threads(args)
-    out = train(cfg, progress=not args.quiet, feature_threads=feature_threads(args))
+    with training_thread_limit(args):
+        out = train(cfg, progress=not args.quiet, feature_threads=feature_threads(args))
     s = read_json(out / SUMMARY_FILE, what="run summary")
     chunk = s.get("chunking")
     label = f"K={s['horizon']}" + (f" H={chunk['size']} ({chunk['execution']})" if chunk else "")

@@ -1,4 +1,5 @@
-"""The image encoder: torchvision's ResNet18 without its classifier, and where its weights come from.
+"""The image encoder: ResNet18 (torchvision's layout, :mod:`pih.policies.resnet`) without its
+classifier, and where its weights come from.
 
 :class:`ImageEncoder` maps a batch of raw wrist images, uint8 ``(B, 60, 60, 3)`` RGB (HWC, as the
 environment returns them), to the 512-d feature ``f^I`` ``(B, 512)`` float32 that ResNet18's global
@@ -21,9 +22,10 @@ Weights (``--encoder-weights``), resolved by :func:`resolve_encoder_weights`:
 Each source has a ``weights_id`` that names its exact weights (the file's SHA-256 for files), the
 key under which image features are cached.
 
-Import order does not matter: :mod:`pih.sim.render` loads triton (which torchvision and
-``torch._dynamo`` import, and whose bundled LLVM used to segfault a process once Mesa's
-llvmpipe had created a GL context) before its first GL context (``tests/test_render.py``).
+torchvision itself is not imported (:mod:`pih.policies.resnet` says why). Import order does not
+matter: :mod:`pih.sim.render` loads triton (which torchvision and ``torch._dynamo`` import, and
+whose bundled LLVM used to segfault a process once Mesa's llvmpipe had created a GL context)
+before its first GL context (``tests/test_render.py``).
 """
 
 from __future__ import annotations
@@ -36,11 +38,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 import torch
-import torchvision
 from torch import nn
 
 from pih.errors import PihError
 from pih.policies.registry import FEATURE_DIM  # noqa: F401 - re-exported
+from pih.policies.resnet import IMAGENET1K_V1_URL, resnet18
 
 if TYPE_CHECKING:
     from pih.envs.peg_in_hole import EnvConfig
@@ -62,17 +64,17 @@ class ImageEncoder(nn.Module):
 
     ``H = W = 60`` in this project (the final feature map is then 2x2 before the average pool).
     ``initialise=False`` leaves the trunk's weights unset (uninitialised memory, no draws from the
-    global RNG) for a caller that loads every one of them strictly next: torchvision's random
+    global RNG) for a caller that loads every one of them strictly next: the random
     initialisation of the 11M weights is 0.25 s a load on the AVX2 VM, paid by every evaluation.
     """
 
     def __init__(self, initialise: bool = True) -> None:
         super().__init__()
         if initialise:
-            trunk = torchvision.models.resnet18(weights=None)
+            trunk = resnet18()
         else:
             with torch.device("meta"):
-                trunk = torchvision.models.resnet18(weights=None)
+                trunk = resnet18()
             trunk = trunk.to_empty(device="cpu")
         trunk.fc = nn.Identity()
         self.trunk = trunk
@@ -198,8 +200,7 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
 
 def imagenet_cache_path() -> Path:
     """Where torchvision keeps ``IMAGENET1K_V1`` for resnet18 in the torch hub cache."""
-    url = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url
-    return Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
+    return Path(torch.hub.get_dir()) / "checkpoints" / IMAGENET1K_V1_URL.rsplit("/", 1)[-1]
 
 
 def resolve_encoder_weights(spec: str, progress: bool = True, pretext_env: "EnvConfig | None" = None) -> EncoderWeights:

@@ -430,10 +430,10 @@ def _deterministic(seed: int) -> Iterator[None]:
 
 
 def make_model() -> torch.nn.Module:
-    """torchvision ``resnet18`` (random init from the global RNG) with a 3-output ``fc``."""
-    from torchvision.models import resnet18
+    """ResNet18 (torchvision's layout and random init, from the global RNG) with a 3-output ``fc``."""
+    from pih.policies.resnet import resnet18
 
-    return resnet18(weights=None, num_classes=3)
+    return resnet18(num_classes=3)
 
 
 def encoder_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:

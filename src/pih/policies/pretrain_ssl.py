@@ -291,11 +291,12 @@ def nt_xent(z: torch.Tensor, temperature: float) -> torch.Tensor:
 
 
 def make_model(config: SslConfig) -> torch.nn.Module:
-    """torchvision ``resnet18`` (random init from the global RNG) whose ``fc`` is the projection MLP."""
+    """ResNet18 (torchvision's layout and random init, from the global RNG) whose ``fc`` is the projection MLP."""
     from torch import nn
-    from torchvision.models import resnet18
 
-    model = resnet18(weights=None)
+    from pih.policies.resnet import resnet18
+
+    model = resnet18()
     model.fc = nn.Sequential(nn.Linear(512, 512, bias=False), nn.BatchNorm1d(512), nn.ReLU(inplace=True),
                              nn.Linear(512, config.projection_dim))
     return model

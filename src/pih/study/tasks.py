@@ -505,7 +505,7 @@ def kind(name: str) -> Callable[[Callable[[Context], dict]], Callable[[Context],
 def execute(run: TaskRun) -> dict:
     """Run one task unless it is already done; returns its done marker. Safe to call from any
     process (local pool, Ray): concurrent calls for one task serialise on its lock."""
-    from pih.threads import limit_threads
+    from pih.threads import thread_limit
 
     store, task = Store(run.root), run.task
     with store.lock(task.name):
@@ -516,10 +516,10 @@ def execute(run: TaskRun) -> dict:
         write_json(store.started(task.name), {"key": run.key, "time": _now(), "node": _node()})
         store.marker(task.name).unlink(missing_ok=True)  # the output is about to change under it
         store.log("start", task.name, run.key, resume=resume, cores=run.cores)
-        limit_threads(run.cores)
         start = time.perf_counter()
         try:
-            result = KINDS[task.kind](Context(run, run.root / task.output if task.output else run.root, resume))
+            with thread_limit(run.cores):
+                result = KINDS[task.kind](Context(run, run.root / task.output if task.output else run.root, resume))
         except BaseException as exc:
             store.log("fail", task.name, run.key, error=f"{type(exc).__name__}: {exc}".splitlines()[0])
             raise
