@@ -189,7 +189,7 @@ def test_optimised_inference_path_falls_back_to_eager(monkeypatch: pytest.Monkey
     from pih.policies.encoders import inference_encoder
 
     encoder = _encoder_with_trained_statistics()
-    def broken(module, example):  # a torch without a working torch.jit
+    def broken(module, example, **kwargs):  # a torch without a working torch.jit
         raise RuntimeError("tracing is gone")
     monkeypatch.setattr(torch.jit, "trace", broken)
     with pytest.warns(RuntimeWarning, match="tracing is gone"):

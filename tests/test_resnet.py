@@ -79,16 +79,43 @@ def test_imagenet_url_is_torchvisions() -> None:
     assert IMAGENET1K_V1_URL == torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url
 
 
-def test_building_and_running_an_encoder_does_not_import_torchvision() -> None:
-    """The point of the module: a process that evaluates or trains skips ``import torchvision``."""
+def test_an_uninitialised_network_draws_nothing_and_takes_a_strict_load() -> None:
+    source = _seeded(resnet18, 5)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(11)
+        empty = resnet18(initialise=False)
+        after = torch.rand(3)
+        torch.manual_seed(11)
+        assert torch.equal(after, torch.rand(3))  # the global RNG did not move
+    assert {t.device.type for t in [*empty.parameters(), *empty.buffers()]} == {"cpu"}
+    assert [(k, v.shape, v.dtype) for k, v in empty.state_dict().items()] == \
+        [(k, v.shape, v.dtype) for k, v in source.state_dict().items()]
+    assert all(p.requires_grad for p in empty.parameters())
+    empty.load_state_dict(source.state_dict(), strict=True)
+    x = torch.randn(2, 3, 60, 60, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        assert torch.equal(empty.eval()(x), source.eval()(x))
+
+
+def test_loading_and_running_an_encoder_imports_neither_torchvision_nor_dynamo(tmp_path) -> None:
+    """The point of the module: a process that evaluates or trains skips ``import torchvision``
+    and ``torch._dynamo`` (both through a random encoder and a strict load from a file)."""
+    from safetensors.torch import save_file
+
+    weights = tmp_path / "trunk.safetensors"
+    save_file({k: v.contiguous() for k, v in _seeded(resnet18, 1).state_dict().items() if not k.startswith("fc.")},
+              str(weights))
     code = (
         "import sys, torch\n"
-        "from pih.policies.encoders import random_encoder, inference_encoder\n"
+        "from pathlib import Path\n"
+        "from pih.policies.encoders import EncoderWeights, random_encoder, inference_encoder\n"
         "import pih.policies.pretrain, pih.policies.pretrain_ssl, pih.policies.policy, pih.evaluate\n"
-        "encoder = random_encoder(0)\n"
-        "fn, name = inference_encoder(encoder)\n"
-        "fn(torch.zeros(2, 60, 60, 3, dtype=torch.uint8))\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision'))\n"
+        f"loaded = EncoderWeights('file', 'file-x', Path({str(weights)!r})).build()\n"
+        "for encoder in (random_encoder(0), loaded):\n"
+        "    fn, name = inference_encoder(encoder)\n"
+        "    assert name == 'onednn-frozen', name\n"
+        "    fn(torch.zeros(2, 60, 60, 3, dtype=torch.uint8))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision' or m.startswith('torch._dynamo')))\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -70,12 +70,7 @@ class ImageEncoder(nn.Module):
 
     def __init__(self, initialise: bool = True) -> None:
         super().__init__()
-        if initialise:
-            trunk = resnet18()
-        else:
-            with torch.device("meta"):
-                trunk = resnet18()
-            trunk = trunk.to_empty(device="cpu")
+        trunk = resnet18(initialise=initialise)
         trunk.fc = nn.Identity()
         self.trunk = trunk
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -141,7 +136,10 @@ def inference_encoder(encoder: ImageEncoder, image_shape: tuple[int, int, int] =
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch.jit's deprecation and tracer warnings
             module = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
-            fast = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(module, probe[:2])))
+            # check_trace=False: the tracer's own check re-runs the module (1 s on the AVX2 VM); the
+            # comparison with eager below is the check that matters, on the result after freezing
+            traced = torch.jit.trace(module, probe[:2], check_trace=False)
+            fast = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
         with torch.inference_mode():
             want, got = encoder(probe), fast(probe)
         diff = float((got - want).abs().max()) / max(1.0, float(want.abs().max()))

@@ -70,7 +70,7 @@ class ResNet18(nn.Module):
     ``nn.Identity()`` for the 512-d feature).
     """
 
-    def __init__(self, num_classes: int = 1000) -> None:
+    def __init__(self, num_classes: int = 1000, initialise: bool = True) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(3, STAGE_WIDTHS[0], kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(STAGE_WIDTHS[0])
@@ -82,6 +82,8 @@ class ResNet18(nn.Module):
         self.layer4 = _stage(STAGE_WIDTHS[2], STAGE_WIDTHS[3], stride=2)
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
         self.fc = nn.Linear(STAGE_WIDTHS[3], num_classes)
+        if not initialise:
+            return
         for module in self.modules():
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
@@ -95,7 +97,28 @@ class ResNet18(nn.Module):
         return self.fc(torch.flatten(self.avgpool(x), 1))
 
 
-def resnet18(num_classes: int = 1000) -> ResNet18:
+def resnet18(num_classes: int = 1000, initialise: bool = True) -> ResNet18:
     """A randomly initialised ResNet18, drawn from the global torch RNG as torchvision's
-    ``resnet18(weights=None, num_classes=num_classes)`` is (the same bits for the same seed)."""
-    return ResNet18(num_classes)
+    ``resnet18(weights=None, num_classes=num_classes)`` is (the same bits for the same seed).
+
+    ``initialise=False``: every weight and buffer left as uninitialised CPU memory, with no draw
+    from the global RNG, for a caller that loads a whole ``state_dict`` strictly next. The layers
+    are built on the meta device without the He-normal pass, then each tensor is replaced by a
+    ``torch.empty`` of its shape. Two torch routes are avoided on purpose, both first-call costs
+    of a new process on the AVX2 VM: ``normal_`` on a meta tensor runs torch's Python reference,
+    whose import pulls in ``torch._dynamo`` (2.4 s), and ``Module.to_empty`` from meta runs
+    ``empty_like``'s reference, which imports sympy (0.7 s; a real initialisation is 0.15 s).
+    """
+    if initialise:
+        return ResNet18(num_classes)
+    with torch.device("meta"):
+        model = ResNet18(num_classes, initialise=False)
+    for module in model.modules():
+        for name, param in module._parameters.items():
+            if param is not None:
+                module._parameters[name] = nn.Parameter(torch.empty(param.shape, dtype=param.dtype),
+                                                        requires_grad=param.requires_grad)
+        for name, buffer in module._buffers.items():
+            if buffer is not None:
+                module._buffers[name] = torch.empty(buffer.shape, dtype=buffer.dtype)
+    return model
