@@ -354,3 +354,29 @@ def test_bad_file_gives_one_line_and_is_not_modified(kind: str, demo_file: Path,
 def test_missing_dataset_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(PihError, match="does not exist"):
         open_demos(tmp_path / "nope.hdf5")
+
+
+def test_an_unchanged_file_is_validated_once_and_a_changed_one_again(demo_file: Path, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """open_demos walks a file's demos once per process while the file is unchanged on disk, and a
+    file edited in place afterwards (same path, same inode) is walked again and refused."""
+    import pih.data.hdf5 as hdf5
+
+    path = tmp_path / "demos.hdf5"
+    shutil.copyfile(demo_file, path)
+    walks = []
+    real = hdf5._validate_demo
+    monkeypatch.setattr(hdf5, "_validate_demo", lambda *a: (walks.append(a[1]), real(*a)))
+    with open_demos(path):
+        pass
+    demos = len(walks)
+    assert demos > 0
+    for _ in range(2):
+        with open_demos(path):
+            pass
+    assert len(walks) == demos  # one walk for three opens
+    with h5py.File(path, "a") as f:  # an in-place edit: the size or modification time moves
+        del f["data/demo_1/obs/ft"]
+    with pytest.raises(PihError, match=re.escape(BAD["missing_key"])):
+        open_demos(path)
+    assert len(walks) > demos

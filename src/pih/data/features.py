@@ -29,6 +29,7 @@ import torch
 
 from pih.data import augment
 from pih.data.demos import DemoFile, SplitArrays, open_demos
+from pih.data.hdf5 import file_identity
 from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import atomic_path, locked, remove_stale
@@ -57,7 +58,7 @@ def read_dataset(path: Path, keys: Sequence[str]) -> Dataset:
     costs about 1.6 s each time; a later call opens the file only for keys not read yet. Every
     call gets its own copies of the arrays."""
     path = Path(path)
-    identity = _file_identity(path) if "image" not in keys else None
+    identity = file_identity(path) if "image" not in keys else None
     if identity is None:
         return _read(path, keys)
     if _READ.get("identity") != identity:
@@ -81,15 +82,6 @@ def _read(path: Path, keys: Sequence[str]) -> Dataset:
 _READ: dict[str, Any] = {}
 """The image-free arrays :func:`read_dataset` has read in this process from one file:
 ``identity`` (the file as it is on disk) and ``dataset`` (every key read so far)."""
-
-
-def _file_identity(path: Path) -> tuple | None:
-    try:
-        resolved = path.resolve()
-        st = resolved.stat()
-    except OSError:
-        return None  # open_demos says what is wrong
-    return (str(resolved), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 def _copy_dataset(dataset: Dataset, keys: Sequence[str]) -> Dataset:

@@ -234,15 +234,39 @@ class DemoFile:
 
 
 def open_demos(path: str | Path) -> DemoFile:
-    """Open and validate a demonstration file read-only; a one-line PihError names any problem."""
+    """Open and validate a demonstration file read-only; a one-line PihError names any problem.
+
+    A file validated before in this process, unchanged on disk since (:func:`file_identity`), is
+    not walked again: the walk over 1000 demos is 2.3 s on the AVX2 VM, and a study's worker opens
+    the same file for each network whose controller reads keys it has not read yet.
+    """
     path = Path(path)
+    identity = file_identity(path)
     handle = _open_hdf5(path)
     try:
-        _validate(path, handle)
+        if identity is None or identity not in _VALIDATED:
+            _validate(path, handle)
+            if identity is not None and identity == file_identity(path):  # unchanged while it was walked
+                _VALIDATED.add(identity)
         return DemoFile(path, handle)
     except BaseException:
         handle.close()
         raise
+
+
+_VALIDATED: set[tuple] = set()
+"""Identities (:func:`file_identity`) of the demonstration files this process has validated."""
+
+
+def file_identity(path: Path) -> tuple | None:
+    """The file as it is on disk: (resolved path, device, inode, size, modification time in ns);
+    None if it cannot be stat'ed. Any rewrite, append or replacement changes it."""
+    try:
+        resolved = path.resolve()
+        st = resolved.stat()
+    except OSError:
+        return None
+    return (str(resolved), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 def load_split(path: str | Path, split: str, keys: Sequence[str] = ("ee", "ft", "actions")) -> SplitArrays:
