@@ -65,7 +65,7 @@ class ImageEncoder(nn.Module):
     ``H = W = 60`` in this project (the final feature map is then 2x2 before the average pool).
     ``initialise=False`` leaves the trunk's weights unset (uninitialised memory, no draws from the
     global RNG) for a caller that loads every one of them strictly next: the random
-    initialisation of the 11M weights is 0.25 s a load on the AVX2 VM, paid by every evaluation.
+    initialisation of the 11M weights is 0.15 s a load on the AVX2 VM, paid by every evaluation.
     """
 
     def __init__(self, initialise: bool = True) -> None:

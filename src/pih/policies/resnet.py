@@ -67,7 +67,9 @@ class ResNet18(nn.Module):
     """ResNet18: stem (7x7/2 convolution, 3x3/2 max pool), four stages, global average pool, ``fc``.
 
     Input ``(B, 3, H, W)`` float32; output ``(B, num_classes)`` (``fc`` may be replaced, e.g. by
-    ``nn.Identity()`` for the 512-d feature).
+    ``nn.Identity()`` for the 512-d feature). ``initialise=False`` skips the He-normal pass over
+    the convolutions and the batch-norm constants (each layer's own default initialisation still
+    runs as it is built); :func:`resnet18` uses it to build on the meta device.
     """
 
     def __init__(self, num_classes: int = 1000, initialise: bool = True) -> None:
