@@ -88,6 +88,22 @@ def limit_threads(n: int) -> None:
 
 
 @contextlib.contextmanager
+def environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables for the block (and the processes it starts), then put each back
+    as it was: its old value, or absent."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+@contextlib.contextmanager
 def thread_limit(n: int | None) -> Iterator[None]:
     """Run the block as :func:`limit_threads` would (None: leave everything as it is), then put the
     environment variables (set, or absent) and torch's thread count back as they were.
@@ -99,19 +115,15 @@ def thread_limit(n: int | None) -> Iterator[None]:
     if n is None:
         yield
         return
-    saved_env = {var: os.environ.get(var) for var in THREAD_ENV}
+    omp = os.environ.get("OMP_NUM_THREADS")
     saved_torch = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
-    limit_threads(n)
     try:
-        yield
+        with environment({var: str(n) for var in THREAD_ENV}):
+            if "torch" in sys.modules:
+                sys.modules["torch"].set_num_threads(n)
+            yield
     finally:
-        for var, value in saved_env.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
         if "torch" in sys.modules:
             if saved_torch is None:
-                omp = saved_env["OMP_NUM_THREADS"]
                 saved_torch = int(omp) if omp and omp.isdigit() and int(omp) > 0 else available_cores()
             sys.modules["torch"].set_num_threads(saved_torch)

@@ -8,9 +8,7 @@ torch nor h5py, so spawned workers start quickly.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
-import os
 import signal
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,7 @@ from pih.data.noise import EpisodeNoise, NoiseInjection
 from pih.data.shards import ShardInfo, write_shard
 from pih.envs.peg_in_hole import EnvConfig, SimulationError
 from pih.expert import ExpertConfig
+from pih.threads import environment
 
 START_METHOD = "spawn"
 """Worker start method: OpenGL contexts do not survive ``fork``."""
@@ -89,7 +88,7 @@ def _run_inline(job: Job, indices: Sequence[int]) -> Iterator[ShardInfo]:
 
 
 def _run_pool(job: Job, indices: Sequence[int], workers: int) -> Iterator[ShardInfo]:
-    with _environment(SINGLE_THREAD_ENV):
+    with environment(SINGLE_THREAD_ENV):  # while the workers start
         pool = mp.get_context(START_METHOD).Pool(workers, initializer=_init_worker, initargs=(job,))
     try:
         yield from pool.imap_unordered(_run_in_worker, indices, chunksize=1)
@@ -122,21 +121,6 @@ def _run_in_worker(index: int) -> ShardInfo:
         assert _JOB is not None, "worker not initialised"
         _RUNNER = EpisodeRunner(_JOB)
     return _RUNNER(index)
-
-
-@contextlib.contextmanager
-def _environment(values: dict[str, str]) -> Iterator[None]:
-    """Set environment variables while child processes are started, then restore them."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def default_workers() -> int:
