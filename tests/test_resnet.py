@@ -97,6 +97,19 @@ def test_an_uninitialised_network_draws_nothing_and_takes_a_strict_load() -> Non
         assert torch.equal(empty.eval()(x), source.eval()(x))
 
 
+def test_a_file_without_batch_counts_loads_to_zero_counts() -> None:
+    """Batch norm's strict load accepts a state_dict without ``num_batches_tracked`` (older
+    torchvision files) and keeps the module's own: zero, never leftover memory."""
+    state = {k: v for k, v in _seeded(resnet18, 2).state_dict().items() if not k.endswith("num_batches_tracked")}
+    for _ in range(3):
+        garbage = torch.full((1 << 16,), 7, dtype=torch.int64)  # memory an allocator may hand back
+        del garbage
+        empty = resnet18(initialise=False)
+        empty.load_state_dict(state, strict=True)
+        counts = [v for k, v in empty.state_dict().items() if k.endswith("num_batches_tracked")]
+        assert counts and all(int(c) == 0 for c in counts)
+
+
 def test_loading_and_running_an_encoder_imports_neither_torchvision_nor_dynamo(tmp_path) -> None:
     """The point of the module: a process that evaluates or trains skips ``import torchvision``
     and ``torch._dynamo`` (both through a random encoder and a strict load from a file)."""

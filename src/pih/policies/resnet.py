@@ -103,10 +103,12 @@ def resnet18(num_classes: int = 1000, initialise: bool = True) -> ResNet18:
     """A randomly initialised ResNet18, drawn from the global torch RNG as torchvision's
     ``resnet18(weights=None, num_classes=num_classes)`` is (the same bits for the same seed).
 
-    ``initialise=False``: every weight and buffer left as uninitialised CPU memory, with no draw
-    from the global RNG, for a caller that loads a whole ``state_dict`` strictly next. The layers
-    are built on the meta device without the He-normal pass, then each tensor is replaced by a
-    ``torch.empty`` of its shape. Two torch routes are avoided on purpose, both first-call costs
+    ``initialise=False``: every weight left as uninitialised CPU memory and every buffer zero,
+    with no draw from the global RNG, for a caller that loads a whole ``state_dict`` strictly
+    next. The layers are built on the meta device without the He-normal pass, then each weight is
+    replaced by a ``torch.empty`` of its shape. Buffers are zeros because batch norm's strict load
+    lets a file omit ``num_batches_tracked`` (older torchvision files do) and keeps the module's
+    own value; leftover memory there would make a saved fine-tuned checkpoint's bytes vary. Two torch routes are avoided on purpose, both first-call costs
     of a new process on the AVX2 VM: ``normal_`` on a meta tensor runs torch's Python reference,
     whose import pulls in ``torch._dynamo`` (2.4 s), and ``Module.to_empty`` from meta runs
     ``empty_like``'s reference, which imports sympy (0.7 s; a real initialisation is 0.15 s).
@@ -121,6 +123,6 @@ def resnet18(num_classes: int = 1000, initialise: bool = True) -> ResNet18:
                 module._parameters[name] = nn.Parameter(torch.empty(param.shape, dtype=param.dtype),
                                                         requires_grad=param.requires_grad)
         for name, buffer in module._buffers.items():
-            if buffer is not None:
-                module._buffers[name] = torch.empty(buffer.shape, dtype=buffer.dtype)
+            if buffer is not None:  # zeros, not leftover memory: see above
+                module._buffers[name] = torch.zeros(buffer.shape, dtype=buffer.dtype)
     return model
