@@ -9,7 +9,6 @@ from __future__ import annotations
 import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads)
 import json
 import os
-import platform
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -31,20 +30,11 @@ class Figure:
     note: str = ""
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def machine() -> dict:
+    """Cores and the provenance record (its ``cpu``: model and vector class, :func:`pih.cpu.describe`)."""
     from pih.provenance import provenance
 
-    return {"cores": os.cpu_count(), "cpu": cpu_model(), **provenance()}
+    return {"cores": os.cpu_count(), **provenance()}
 
 
 def best_rate(fn: Callable[[], int], repeats: int = 3) -> float:

@@ -1,6 +1,6 @@
 """``make bench``: run the benchmarks, print each figure, append them to bench/results.json.
 
-Usage: python bench/run.py [--quick | NAME ...]   (names: env, encoder, collect, arm6, policy, train, reproduce)
+Usage: python bench/run.py [--quick | NAME ...]   (names: env, encoder, collect, arm6, policy, train, startup, reproduce)
 No names: all of them (``make bench``, about 30 minutes, most of it the paper study);
 ``make bench-quick`` (``--quick``) leaves out ``reproduce`` (about 4 minutes).
 Benchmarks never run inside ``make test``; their targets are checked here, not by timed tests.
@@ -17,8 +17,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from common import append_results  # noqa: E402
 
-BENCHMARKS = ("env", "encoder", "collect", "arm6", "policy", "train", "reproduce")
-QUICK = ("env", "encoder", "collect", "arm6", "policy", "train")
+BENCHMARKS = ("env", "encoder", "collect", "arm6", "policy", "train", "startup", "reproduce")
+QUICK = ("env", "encoder", "collect", "arm6", "policy", "train", "startup")
 """Everything but ``reproduce`` (the whole paper study, about half an hour)."""
 
 

@@ -117,12 +117,10 @@ def resnet18(num_classes: int = 1000, initialise: bool = True) -> ResNet18:
         return ResNet18(num_classes)
     with torch.device("meta"):
         model = ResNet18(num_classes, initialise=False)
-    for module in model.modules():
-        for name, param in module._parameters.items():
-            if param is not None:
-                module._parameters[name] = nn.Parameter(torch.empty(param.shape, dtype=param.dtype),
-                                                        requires_grad=param.requires_grad)
-        for name, buffer in module._buffers.items():
-            if buffer is not None:  # zeros, not leftover memory: see above
-                module._buffers[name] = torch.zeros(buffer.shape, dtype=buffer.dtype)
+    for module in model.modules():  # assigning to a registered name keeps its registration
+        for name, param in list(module.named_parameters(recurse=False)):
+            setattr(module, name, nn.Parameter(torch.empty(param.shape, dtype=param.dtype),
+                                               requires_grad=param.requires_grad))
+        for name, buffer in list(module.named_buffers(recurse=False)):
+            setattr(module, name, torch.zeros(buffer.shape, dtype=buffer.dtype))  # zeros: see above
     return model
