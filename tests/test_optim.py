@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import copy
+import subprocess
+import sys
+import textwrap
 from collections.abc import Callable
 
 import pytest
@@ -81,7 +84,7 @@ def adam_steps(monkeypatch) -> list[int]:
 def test_lean_step_is_fused_adam_bit_for_bit(split, adam_steps):
     grads = _grads(_net(), 30)
     lean = _run(LeanAdam, grads, split=split, fused=True)
-    assert len(adam_steps) == 1  # the first step creates the state; the 29 after it take the short path
+    assert adam_steps == []  # the first step makes the state (Adam's _init_group) and takes the short path too
     adam_steps.clear()
     _same(lean, _run(torch.optim.Adam, grads, split=split, fused=True))
     assert int(lean[1].state[next(lean[0].feature_mlp.parameters())]["step"]) == 20  # skipped every third step
@@ -97,6 +100,40 @@ def test_a_resumed_lean_optimizer_continues_as_adam_would(adam_steps):
     lean = _run(LeanAdam, grads[12:], state, fused=True)
     assert adam_steps == []
     _same(lean, _run(torch.optim.Adam, grads[12:], state, fused=True))
+
+
+def test_adam_resumes_from_a_lean_optimizer_state():
+    """The other way round: LeanAdam's state dict (Adam's format) loads into Adam, whose steps go on
+    bit-equal to LeanAdam's own."""
+    grads = _grads(_net(), 16, seed=4)
+    net, opt = _run(LeanAdam, grads[:8], fused=True)
+    state = copy.deepcopy({"net": net.state_dict(), "opt": opt.state_dict()})
+    assert state["opt"]["param_groups"][0]["fused"] is True and len(state["opt"]["state"]) == len(list(net.parameters()))
+    _same(_run(torch.optim.Adam, grads[8:], state, fused=True), _run(LeanAdam, grads[8:], state, fused=True))
+
+
+def test_a_process_that_trains_with_lean_adam_never_imports_dynamo():
+    """Construction, zero_grad, the first and later steps, state_dict and load_state_dict stay off
+    torch._dynamo (whose import is seconds once per process); the control, torch's own Adam,
+    imports it, so the check can fail."""
+    script = textwrap.dedent("""
+        import sys
+        import torch
+        from pih.optim import LeanAdam
+        cls = LeanAdam if sys.argv[1] == "lean" else torch.optim.Adam
+        net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
+        opt = cls(net.parameters(), lr=1e-3, fused=True)
+        x = torch.randn(32, 8)
+        for _ in range(3):
+            opt.zero_grad(set_to_none=True)
+            net(x).pow(2).mean().backward()
+            opt.step()
+        opt.load_state_dict(opt.state_dict())
+        print("torch._dynamo" in sys.modules)
+    """)
+    seen = {name: subprocess.run([sys.executable, "-c", script, name], capture_output=True, text=True, check=True)
+            .stdout.split()[-1] for name in ("lean", "adam")}
+    assert seen == {"lean": "False", "adam": "True"}
 
 
 def _scaler(opt: torch.optim.Optimizer) -> None:

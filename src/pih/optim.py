@@ -5,27 +5,50 @@ every ``step()`` first walks the parameters in Python (lazy state, sparse and co
 grouping by device and dtype, scalar conversions): about 120 us of a 280 us step for a
 controller head's parameters on this VM (the two kernel calls are the other 160 us), some 5 % of a
 K = 1 training step. :class:`LeanAdam` is
-that optimizer with a shorter ``step``: once every parameter that has a gradient has its state
-(from the first step on, and after a resume's ``load_state_dict``), it makes the same two calls
-Adam's fused path makes, ``torch._foreach_add_`` on the step counts and ``torch._fused_adam_``
+that optimizer with a shorter ``step``: it makes the same two calls Adam's fused path makes, ``torch._foreach_add_`` on the step counts and ``torch._fused_adam_``
 with the group's hyper-parameters, on the same tensors in the same order, so the parameters,
 the moments and the step counts are the same bits (``tests/test_optim.py``). Everything else (a
 closure, AMSGrad, ``maximize``, a tensor learning rate, a non-CPU or non-fp32 parameter, a grad
-scaler's ``grad_scale`` / ``found_inf``, the first step) goes through ``torch.optim.Adam.step``.
+scaler's ``grad_scale`` / ``found_inf``) goes through ``torch.optim.Adam.step``.
 The state dict is Adam's: checkpoints written with either load into the other.
 
-``torch._fused_adam_`` is a private op; torch is pinned (2.14.1), and the test compares the two
-paths bit for bit, so a torch whose op changes fails there first.
+A parameter's first step makes its state with Adam's own ``_init_group`` (zero moments, a zero
+fp32 step count on the parameter's device), as Adam's step would; a resume's ``load_state_dict``
+brings it instead.
+
+``torch.optim.Optimizer`` wraps ``add_param_group`` (called by ``__init__``), ``zero_grad``,
+``state_dict`` and ``load_state_dict`` in ``torch._disable_dynamo``, whose first call imports
+``torch._dynamo``, and Adam's own ``step`` imports it too: about 2.5 s once per process on the
+AVX2 VM, in every process that trains. pih never compiles an optimizer, so :class:`LeanAdam`
+binds the four methods unwrapped (the same code without the compiler guard); a process that
+trains with it on the short path never imports ``torch._dynamo`` (``tests/test_optim.py``).
+
+``torch._fused_adam_`` and ``Adam._init_group`` are private; torch is pinned (2.14.1), and the
+test compares the two paths bit for bit, so a torch whose op or state layout changes fails there
+first.
 """
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 
+def _undecorated(method: Callable) -> Callable:
+    """The function ``torch._disable_dynamo`` wrapped (``functools.wraps`` keeps it as ``__wrapped__``)."""
+    inner = getattr(method, "__wrapped__", None)
+    return inner if callable(inner) else method
+
+
 class LeanAdam(torch.optim.Adam):
-    """``torch.optim.Adam`` (construct it with ``fused=True``) whose steady-state ``step`` calls
-    the fused kernel directly; parameters, moments and step counts bit-equal to Adam's."""
+    """``torch.optim.Adam`` (construct it with ``fused=True``) whose ``step`` calls the fused
+    kernel directly; parameters, moments and step counts bit-equal to Adam's."""
+
+    add_param_group = _undecorated(torch.optim.Optimizer.add_param_group)
+    zero_grad = _undecorated(torch.optim.Optimizer.zero_grad)
+    state_dict = _undecorated(torch.optim.Optimizer.state_dict)
+    load_state_dict = _undecorated(torch.optim.Optimizer.load_state_dict)
 
     def _lean_groups(self) -> list[tuple[dict, list[torch.Tensor], list[dict]]] | None:
         """Per group with gradients, ``(group, params, states)`` when the short path applies, else None."""
@@ -40,12 +63,15 @@ class LeanAdam(torch.optim.Adam):
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
                 continue
-            states = [self.state.get(p) for p in params]
-            if any(not s or p.device.type != "cpu" or p.dtype != torch.float32 or p.grad.is_sparse
-                   for p, s in zip(params, states)):
+            if any(p.device.type != "cpu" or p.dtype != torch.float32 or p.grad.is_sparse for p in params):
                 return None
-            work.append((group, params, states))
-        return work
+            work.append((group, params))
+        out = []
+        for group, params in work:
+            if any(not self.state.get(p) for p in params):  # first step of a parameter: Adam's own state
+                self._init_group(group, [], [], [], [], [], [])
+            out.append((group, params, [self.state[p] for p in params]))
+        return out
 
     def step(self, closure=None):  # type: ignore[override]
         """One Adam step; returns the closure's loss when one is given (that call is Adam's own)."""
