@@ -4,9 +4,9 @@
 every ``step()`` first walks the parameters in Python (lazy state, sparse and complex checks,
 grouping by device and dtype, scalar conversions): about 120 us of a 280 us step for a
 controller head's parameters on this VM (the two kernel calls are the other 160 us), some 5 % of a
-K = 1 training step. :class:`LeanAdam` is
-that optimizer with a shorter ``step``: it makes the same two calls Adam's fused path makes, ``torch._foreach_add_`` on the step counts and ``torch._fused_adam_``
-with the group's hyper-parameters, on the same tensors in the same order, so the parameters,
+K = 1 training step. :class:`LeanAdam` is that optimizer with a shorter ``step``: it makes the
+same two calls Adam's fused path makes, ``torch._foreach_add_`` on the step counts and
+``torch._fused_adam_`` with the group's hyper-parameters, on the same tensors in the same order, so the parameters,
 the moments and the step counts are the same bits (``tests/test_optim.py``). Everything else (a
 closure, AMSGrad, ``maximize``, a tensor learning rate, a non-CPU or non-fp32 parameter, a grad
 scaler's ``grad_scale`` / ``found_inf``) goes through ``torch.optim.Adam.step``.
@@ -18,7 +18,7 @@ brings it instead.
 
 ``torch.optim.Optimizer`` wraps ``add_param_group`` (called by ``__init__``), ``zero_grad``,
 ``state_dict`` and ``load_state_dict`` in ``torch._disable_dynamo``, whose first call imports
-``torch._dynamo``, and Adam's own ``step`` imports it too: about 2.5 s once per process on the
+``torch._dynamo``, and Adam's own ``step`` imports it too: about 2 s once per process on the
 AVX2 VM, in every process that trains. pih never compiles an optimizer, so :class:`LeanAdam`
 binds the four methods unwrapped (the same code without the compiler guard); a process that
 trains with it on the short path never imports ``torch._dynamo`` (``tests/test_optim.py``).
@@ -64,14 +64,13 @@ class LeanAdam(torch.optim.Adam):
             if not params:
                 continue
             if any(p.device.type != "cpu" or p.dtype != torch.float32 or p.grad.is_sparse for p in params):
-                return None
-            work.append((group, params))
-        out = []
-        for group, params in work:
-            if any(not self.state.get(p) for p in params):  # first step of a parameter: Adam's own state
+                return None  # Adam's step: a state made below for an earlier group is the state it would make
+            states = [self.state.get(p) for p in params]
+            if not all(states):  # a parameter's first step: Adam's own state
                 self._init_group(group, [], [], [], [], [], [])
-            out.append((group, params, [self.state[p] for p in params]))
-        return out
+                states = [self.state[p] for p in params]
+            work.append((group, params, states))
+        return work
 
     def step(self, closure=None):  # type: ignore[override]
         """One Adam step; returns the closure's loss when one is given (that call is Adam's own)."""
