@@ -99,6 +99,43 @@ def test_the_graph_is_one_checked_model_with_raw_inputs_and_a_dynamic_batch(trai
     assert {"Conv", "Gemm"} <= ops or {"Conv", "MatMul"} <= ops  # encoder and head in the same graph
 
 
+def test_the_image_is_normalised_with_full_size_constants_and_the_same_bits(loaded: dict, recorded: dict,
+                                                                          trained: dict) -> None:
+    """ONNX Runtime's int8 graph runs channels-last, where a (1, 1, 1, 3) broadcast of the ImageNet
+    mean and std takes a slow path (8 % of an int8 call on the AVX2 VM): the export normalises
+    with (1, 3, 60, 60) constants, which must give the same bits and leave the policy as it was."""
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    from pih.export import full_size_normalisation
+
+    policy = loaded["resnet+ft-feat"][0]
+    before = {k: getattr(policy.module.encoder, k).clone() for k in ("mean", "std")}
+    module = full_size_normalisation(policy.module, (60, 60, 3))
+    assert module is not policy.module and tuple(module.encoder.mean.shape) == (1, 3, 60, 60)
+    for name, value in before.items():  # the live policy keeps its (1, 3, 1, 1) buffers
+        assert getattr(policy.module.encoder, name).shape == (1, 3, 1, 1)
+        assert torch.equal(getattr(policy.module.encoder, name), value)
+        assert torch.equal(getattr(module.encoder, name), value.expand(1, 3, 60, 60))
+    image, ft = torch.from_numpy(recorded["image"][:7]), torch.from_numpy(recorded["ft"][:7])
+    with torch.no_grad():
+        want = policy.module(image, ft, None)
+        for rows in (slice(0, 7), slice(3, 4)):  # a batch and batch 1
+            assert torch.equal(module(image[rows], ft[rows], None), policy.module(image[rows], ft[rows], None))
+    assert torch.equal(module(image, ft, None), want)
+    eef = loaded["eef"][0].module  # no image: nothing to change
+    assert full_size_normalisation(eef, (60, 60, 3)) is eef
+
+    model = onnx.load(str(trained["onnx"]["resnet+ft-feat"]))
+    constants = {o: numpy_helper.to_array(n.attribute[0].t) for n in model.graph.node if n.op_type == "Constant"
+                 for o in n.output}
+    constants.update({i.name: numpy_helper.to_array(i) for i in model.graph.initializer})
+    image_ops = [n for n in model.graph.node if n.op_type in ("Sub", "Div") and "/encoder/" in n.name]
+    shapes = sorted(constants[i].shape for n in image_ops for i in n.input if i in constants)
+    assert shapes == [(), (1, 3, 60, 60), (1, 3, 60, 60)]  # x / 255, - mean, / std
+
+
 def test_metadata_names_the_controller_its_environment_and_origin(trained: dict, loaded: dict) -> None:
     from pih.policies.encoders import file_sha256
 

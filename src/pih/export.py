@@ -27,6 +27,7 @@ chunked file through the same chunk executor as its checkpoint).
 
 from __future__ import annotations
 
+import copy
 import functools
 import io
 import json
@@ -134,18 +135,43 @@ def keyed_module(module: "torch.nn.Module", keys: tuple[str, ...]) -> "torch.nn.
     return KeyedInputs().eval()
 
 
+def full_size_normalisation(module: "torch.nn.Module", image_shape: tuple[int, int, int]) -> "torch.nn.Module":
+    """``module`` (a :class:`~pih.policies.controllers.PolicyModule`), or a copy of it whose image
+    encoder subtracts the ImageNet mean and divides by the std with constants of the image's full
+    size, (1, 3, H, W), instead of (1, 3, 1, 1): the same operations on the same values, so the
+    same bits (``tests/test_export.py``). In an int8 file ONNX Runtime runs the quantised
+    convolutions channels-last and folds the image's NHWC -> NCHW transpose away, which leaves
+    the mean and std broadcast as (1, 1, 1, 3) over (B, 60, 60, 3): its slow per-element path
+    (82 against 17 us for one such node on a 60x60 image). On the AVX2 VM (2026-12-17, the bench's
+    checkpoint, 40 alternated blocks of 50 calls) full-size constants took an int8 call's p50 from
+    3.55 to 3.26 ms on both cores and 4.67 to 4.41 ms on one thread, faster in 90 and 95 % of the
+    blocks; fp32 files stay channels-first and did not move (5.24 / 5.29 ms). Batches broadcast
+    over the batch axis only. ``module`` itself is left as it is (returned unchanged when it sees
+    no image)."""
+    encoder = getattr(module, "encoder", None)
+    if encoder is None:
+        return module
+    module = copy.deepcopy(module)
+    height, width, _ = image_shape
+    for name in ("mean", "std"):
+        setattr(module.encoder, name, getattr(module.encoder, name).expand(1, 3, height, width).contiguous())
+    return module
+
+
 def onnx_bytes(policy: "Policy", opset: int = OPSET) -> bytes:
     """The serialised ONNX model of ``policy.module`` with its metadata, checked by ``onnx.checker``."""
     import onnx
     import torch
 
     keys = policy.spec.keys
-    sample = tuple(torch.from_numpy(a) for a in check_inputs(policy.spec, _image_shape(policy.env_config), 2).values())
+    image_shape = _image_shape(policy.env_config)
+    sample = tuple(torch.from_numpy(a) for a in check_inputs(policy.spec, image_shape, 2).values())
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter is deprecated; the dynamo one needs onnxscript
         torch.onnx.export(
-            keyed_module(policy.module, keys), sample, buffer, input_names=list(keys),
+            keyed_module(full_size_normalisation(policy.module, image_shape), keys), sample, buffer,
+            input_names=list(keys),
             output_names=[OUTPUT_NAME], dynamic_axes={k: {0: "batch"} for k in (*keys, OUTPUT_NAME)},
             opset_version=opset, do_constant_folding=True, dynamo=False,
         )
