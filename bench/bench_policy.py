@@ -23,8 +23,8 @@ Timing runs in rounds: each round times every path for a block of consecutive ca
 path runs warm (its weights in cache, as in a control loop that calls one policy) while a shared
 machine's load drift hits all paths alike. Every path must give the eager actions to 1e-5 m
 before it is timed. Besides the wall time (the figure), each call's CPU time
-(``time.thread_time``, the calling thread only) is noted. A last figure is the FLOP bound:
-ResNet18's forward at the one-thread dense matmul rate.
+(``time.thread_time``, the calling thread only) is noted. The last figures are the FLOP bound,
+ResNet18's forward at the one-thread dense matmul rate, and each ONNX Runtime path's p50 over it.
 """
 
 from __future__ import annotations
@@ -205,7 +205,18 @@ def measure(run_dir: Path, onnx_path: Path, rows: list, int8_path: Path | None =
         timed["torch.compile (inductor), channels_last, 1 thread"] = (1, act)
     check_same({name: act for name, (_, act) in timed.items() if "int8" not in name}, policy.select_action, rows)
     times = time_in_rounds(timed, rows)
-    return summarise(times, compile_seconds, (load_before, load_average())) + [flop_bound()]
+    bound = flop_bound()
+    figures = summarise(times, compile_seconds, (load_before, load_average()))
+    return figures + [bound] + bound_ratios(times, bound.value)
+
+
+def bound_ratios(times: dict[str, Timings], bound_ms: float) -> list[Figure]:
+    """Each ONNX Runtime path's p50 over the one-core fp32 FLOP bound (``bound_ms``), measured in
+    the same run: above 1, fp32 on one core is slower than its arithmetic allows; an int8 or
+    all-cores path below 1 is doing what one fp32 core cannot."""
+    return [Figure(f"latency p50 over the one-core fp32 FLOP bound, {name}",
+                   percentiles_ms(times[name].wall)[50] / bound_ms, "x", note=f"bound {bound_ms:.2f} ms, same run")
+            for name in (ORT_ONE, ORT_ALL, INT8_ONE, INT8_ALL) if name in times]
 
 
 def flop_bound() -> Figure:
