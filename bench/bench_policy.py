@@ -120,11 +120,12 @@ def int8_error_figure(onnx_path: Path, int8_path: Path, demos: Path) -> Figure:
     from pih.export import OnnxPolicy
     from pih.quantize import INT8_P99_TOLERANCE_MM, action_error, recorded_observations
 
-    fp32 = OnnxPolicy(onnx_path)
-    error = action_error(fp32, OnnxPolicy(int8_path), recorded_observations(demos, "test", fp32.keys, 512))
+    fp32, int8 = OnnxPolicy(onnx_path), OnnxPolicy(int8_path)
+    error = action_error(fp32, int8, recorded_observations(demos, "test", fp32.keys, 512))
     return Figure("int8 action error p99 against fp32 (recorded test-split observations)", error.p99_mm, "mm",
                   f"<= {INT8_P99_TOLERANCE_MM}", error.p99_mm <= INT8_P99_TOLERANCE_MM,
-                  f"max {error.max_mm:.3f} mm, mean {error.mean_mm:.4f} mm over {error.samples} observations")
+                  f"max {error.max_mm:.3f} mm, mean {error.mean_mm:.4f} mm over {error.samples} observations; "
+                  f"plan {int8.metadata.get('int8_plan')}, {int8.metadata.get('int8_weight_bits')}-bit weights")
 
 
 def compiled_path(policy, rows: list) -> tuple[Act, float]:

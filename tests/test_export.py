@@ -356,6 +356,103 @@ def test_int8_weights_take_the_bits_the_file_records(trained: dict, tmp_path: Pa
         quantize_int8(trained["onnx"]["resnet+ft-feat"], tmp_path / "x.onnx", {}, 6)
 
 
+def test_int8_plans_quantise_the_image_trunk_alone_so_forces_beyond_the_demonstrations_pass(
+        trained: dict, tmp_path: Path) -> None:
+    """Static quantisation clamps every tensor it touches to the range calibration saw: the F/T
+    input, the feature MLP, the head and the action stay fp32, so a force far beyond the
+    demonstrations' moves the int8 policy's action as it moves fp32's."""
+    import onnx
+
+    from pih.export import OnnxPolicy
+    from pih.quantize import INT8_P99_TOLERANCE_MM, action_error, quantize_int8, recorded_observations
+
+    source = trained["onnx"]["resnet+ft-feat"]
+    fp32 = OnnxPolicy(source)
+    calibration = recorded_observations(trained["demos"], "train", fp32.keys, 32)
+    check = recorded_observations(trained["demos"], "test", fp32.keys, 64)
+    names = [n.name for n in onnx.load(str(source)).graph.node]
+    stem = next(n for n in names if n.endswith("trunk/conv1/Conv"))
+    files = {plan: tmp_path / f"{plan}.onnx" for plan in ("trunk", "trunk-stem-fp32")}
+    quantised = {plan: quantize_int8(source, path, calibration, plan=plan) for plan, path in files.items()}
+    assert quantised["trunk"] and all("/encoder/trunk/" in n for n in quantised["trunk"]) and stem in quantised["trunk"]
+    assert quantised["trunk-stem-fp32"] == [n for n in quantised["trunk"] if n != stem]
+    strong = {k: v.copy() for k, v in check.items()}
+    strong["ft"] = check["ft"] * 20.0 + 30.0  # far outside the recorded forces (the calibration range)
+    for plan, path in files.items():
+        model = onnx.load(str(path))
+        assert OnnxPolicy(path).metadata["int8_plan"] == plan
+        floats = {t.name for t in model.graph.initializer if t.data_type == onnx.TensorProto.FLOAT}
+        made_by = {o: n for n in model.graph.node for o in n.output}
+        for node in model.graph.node:
+            if node.op_type == "QuantizeLinear":  # only the trunk's tensors (and, plan 'trunk', its input image)
+                producer = made_by.get(node.input[0])
+                assert producer is None or "/encoder/" in producer.name, (plan, node.name)
+            if node.op_type in ("Conv", "Gemm"):  # fp32 weights: the fully connected layers, and the stem but in 'trunk'
+                in_fp32 = node.op_type == "Gemm" or (node.name == stem and plan != "trunk")
+                assert (node.input[1] in floats) == in_fp32, (plan, node.name)
+        assert made_by["action"].op_type == "Add"  # the denormalised action, not a dequantised one
+        error = action_error(fp32, OnnxPolicy(path), check)
+        assert 0 < error.p99_mm <= INT8_P99_TOLERANCE_MM
+        int8 = OnnxPolicy(path)  # the same images: the F/T change's effect on the action, each way
+        want = fp32.select_actions(strong) - fp32.select_actions(check)
+        got = int8.select_actions(strong) - int8.select_actions(check)
+        assert np.median(np.abs(want).max(axis=1)) > 1e-6  # the forces move the action
+        assert np.abs(got - want).max() < 0.1 * np.abs(want).max(), (plan, np.abs(got - want).max(), np.abs(want).max())
+    with pytest.raises(ValueError, match="unknown int8 plan"):
+        quantize_int8(source, tmp_path / "x.onnx", calibration, plan="half")
+
+
+def test_int8_export_keeps_the_first_plan_within_tolerance_and_refuses_when_none_is(
+        trained: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """Each plan's check decides (its error scripted here): the first plan out of tolerance gives
+    way to the next, which the file records; when every plan is out, one line names each plan's
+    error, exit status 2, and a file already at --out stays as it was, even with --force."""
+    import pih.quantize as quantize
+    from pih.cli import main
+    from pih.export import OnnxPolicy
+
+    def scripted(*p99s: float):
+        calls = iter(p99s)
+
+        def fake(reference: object, candidate: object, observations: dict) -> quantize.ActionError:
+            p99 = next(calls)
+            return quantize.ActionError(p99 * 1.5, p99, p99 / 3, len(observations["image"]))
+        return fake
+
+    source, demos = trained["onnx"]["resnet+ft-feat"], trained["demos"]
+    monkeypatch.setattr(quantize, "action_error", scripted(0.31, 0.15))
+    summary = quantize.quantize_policy(source, tmp_path / "fallback.onnx", demos)
+    assert summary.rejected == (("trunk", 0.31),) and summary.error.p99_mm == 0.15
+    assert summary.plan == "trunk-stem-fp32" == OnnxPolicy(summary.out).metadata["int8_plan"]
+    assert "but its first convolution" in summary.line() and "plan 'trunk' had p99 0.310 mm" in summary.line()
+
+    monkeypatch.setattr(quantize, "action_error", scripted(0.12))
+    first = quantize.quantize_policy(source, tmp_path / "first.onnx", demos)
+    assert first.rejected == () and first.plan == "trunk" and "first convolution" not in first.line()
+
+    out = tmp_path / "deployed.onnx"
+    out.write_bytes(b"the policy on the robot")
+    monkeypatch.setattr(quantize, "action_error", scripted(0.56, 0.26))
+    code = main(["export", "--checkpoint", str(trained["runs"]["resnet+ft-feat"]), "--out", str(out),
+                 "--precision", "int8", "--force"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "0.560 mm (trunk), 0.260 mm (trunk-stem-fp32) > 0.2 mm" in err[0] and "keep fp32" in err[0]
+    assert out.read_bytes() == b"the policy on the robot"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deployed.onnx", "fallback.onnx", "first.onnx"]
+
+
+def test_int8_export_of_a_controller_without_an_image_is_refused_in_one_line(trained: dict, tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture) -> None:
+    from pih.cli import main
+
+    out = tmp_path / "eef.int8.onnx"
+    code = main(["export", "--checkpoint", str(trained["runs"]["eef"]), "--out", str(out), "--precision", "int8"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "no image encoder" in err[0] and "keep fp32" in err[0]
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
 def test_int8_export_without_its_demonstrations_is_one_line_and_writes_nothing(trained: dict, tmp_path: Path,
                                                                               capsys: pytest.CaptureFixture) -> None:
     from pih.cli import main

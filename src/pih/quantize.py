@@ -4,16 +4,15 @@
 QDQ format, weights int8 per output channel, activations uint8 per tensor, calibrated (min/max)
 on recorded observations of the training split of the checkpoint's own demonstrations (the
 images, F/T and tip positions the controller was trained on), so the activation ranges are the
-ones the controller meets. ONNX Runtime runs the quantised convolutions and matrix products with
-its int8 kernels (AMX / VNNI where the CPU has them). The fp32 graph's uint8 image input, its
-casts and the normalisation stay as they are; only the convolutions, matrix products and their
-neighbours are quantised.
+ones the controller meets. ONNX Runtime runs the quantised convolutions with its int8 kernels
+(AMX / VNNI where the CPU has them). The fp32 graph's uint8 image input, its casts and the
+normalisation stay as they are; only the image trunk is quantised (below).
 
 Weights take 8 bits where the CPU has an exact int8 dot product (VNNI or AMX), 7 bits elsewhere
 (ONNX Runtime's ``reduce_range``): without VNNI, x86 int8 kernels sum pairs of uint8 x int8
 products in saturating 16-bit lanes (``vpmaddubsw``), and full-range weights overflow them. On the
 AVX2-only development VM (AMD EPYC, 2026-12-17) full range gave a p99 action error of 0.210 mm on
-the export test's checkpoint, 7 bits 0.154 mm. The choice (:func:`int8_weight_bits`) is the
+the export test's checkpoint, 7 bits 0.154 mm (whole-graph files, before the plans below). The choice (:func:`int8_weight_bits`) is the
 exporting machine's, made for the CPU the policy will run on when that is the same one, and is
 recorded in the file's metadata (``int8_weight_bits``).
 
@@ -21,10 +20,27 @@ recorded in the file's metadata (``int8_weight_bits``).
 kernels (a bf16 graph with compute ops fails to load; onnxruntime issue #28768), so a bf16 ONNX
 file could not run where ``OnnxPolicy`` runs.
 
+What is quantised: the image encoder's ResNet18 trunk alone (:data:`PLANS`), the network's
+arithmetic. The F/T and tip inputs, their normalisation, the feature MLP, the head and the action
+stay fp32, because static quantisation gives every tensor it touches the range calibration saw:
+quantising the whole graph put quantise / dequantise pairs on the normalised F/T input, the
+concatenations and the action, which clamped the F/T readings to the demonstrations' range (a few
+newtons, where closed-loop contact reaches 60 N). On the AVX2 VM such an export of the `thorough`
+study's 1.7 (`resnet+ft-feat`; its first convolution and its four fully connected layers in fp32,
+the tensors between them quantised; 3 training seeds x 100 insertions from the same initial
+conditions, `pih eval --onnx`) inserted 80.7 % against fp32's 85.7 %, -5.0 points [-10.0, -0.7]
+(McNemar p = 0.014), its force aborts 5 -> 16 %, while its open-loop action error (p99 0.15 to
+0.17 mm on the test split, whose forces are the demonstrations') passed the check.
+
 Correctness: :func:`action_error` compares the quantised policy with the fp32 one on recorded
-observations (the test split) in millimetres; :func:`quantize_policy` refuses a result whose
-99th-percentile action error exceeds :data:`INT8_P99_TOLERANCE_MM`. The closed-loop check is a
-paired evaluation (``pih eval --onnx`` of both files with one seed: same initial conditions).
+observations (the test split) in millimetres, and a result whose 99th-percentile action error
+exceeds :data:`INT8_P99_TOLERANCE_MM` is not kept. :func:`quantize_policy` tries the plans of
+:data:`PLANS` in order and keeps the first within the tolerance: the whole trunk in int8, then the
+trunk with its first convolution in fp32 (its input, the normalised image, is quantised per tensor
+over three channels: on the AVX2 VM that input's error alone took 1.7's p99 from 0.16 to 0.24 mm).
+A controller neither plan fits, or one without an image, is refused with one line. The file's
+metadata names the plan (``int8_plan``). The closed-loop check is a paired evaluation (``pih eval
+--onnx`` of both files with one seed: same initial conditions).
 """
 
 from __future__ import annotations
@@ -47,6 +63,12 @@ CHECK_SAMPLES = 512
 INT8_P99_TOLERANCE_MM = 0.2
 """Largest 99th-percentile |int8 - fp32| action error accepted, mm (the radial gap is 0.35 mm,
 one action at most 2 mm)."""
+PLANS: tuple[str, ...] = ("trunk", "trunk-stem-fp32")
+"""What :func:`quantize_policy` tries, in order (:func:`quantised_nodes`): ``trunk`` quantises
+every node of the image encoder's ResNet18 trunk; ``trunk-stem-fp32`` the same but its first
+convolution. Nothing outside the trunk is quantised in either."""
+TRUNK_SCOPE = "/encoder/trunk/"
+"""What the exported graph's node names of the image encoder's trunk contain (:mod:`pih.export`)."""
 
 
 @dataclass(frozen=True)
@@ -101,10 +123,27 @@ def int8_weight_bits(flags: frozenset[str] | None = None) -> int:
     return 8 if exact_int8_dot(flags) else 7
 
 
-def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weight_bits: int | None = None) -> None:
+def quantised_nodes(model_path: Path, plan: str) -> list[str]:
+    """Names of the nodes of the (pre-processed) fp32 model at ``model_path`` that ``plan``
+    (:data:`PLANS`) quantises, in graph order; empty when the model has no image trunk."""
+    import onnx
+
+    if plan not in PLANS:
+        raise ValueError(f"unknown int8 plan {plan!r}; one of {', '.join(PLANS)}")
+    trunk = [n for n in onnx.load(str(model_path)).graph.node if TRUNK_SCOPE in n.name]
+    if plan == "trunk-stem-fp32":
+        stem = next((n for n in trunk if n.op_type == "Conv"), None)
+        trunk = [n for n in trunk if n is not stem]
+    return [n.name for n in trunk]
+
+
+def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weight_bits: int | None = None,
+                  plan: str = PLANS[0]) -> list[str]:
     """Write the int8 QDQ model of ``fp32_path`` to ``out`` (the caller makes it atomic), its
-    metadata kept with ``precision`` set to ``int8`` and ``int8_weight_bits`` to the weights'
-    range (``weight_bits``: 8 or 7; default :func:`int8_weight_bits` of this machine)."""
+    metadata kept with ``precision`` set to ``int8``, ``int8_weight_bits`` to the weights' range
+    (``weight_bits``: 8 or 7; default :func:`int8_weight_bits` of this machine) and ``int8_plan``
+    to ``plan``; returns the nodes it quantised. :class:`PihError` when the model has no image
+    trunk (nothing the plans quantise)."""
     import tempfile
 
     import onnx
@@ -117,15 +156,21 @@ def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarr
     with tempfile.TemporaryDirectory(prefix="pih-quant-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        nodes = quantised_nodes(prepared, plan)
+        if not nodes:
+            raise PihError(f"{fp32_path}: the controller has no image encoder, so int8 has nothing to quantise; "
+                           "keep fp32")
         quantize_static(str(prepared), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
                         per_channel=True, reduce_range=bits == 7, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
-                        calibrate_method=CalibrationMethod.MinMax)
+                        calibrate_method=CalibrationMethod.MinMax, nodes_to_quantize=nodes)
     model = onnx.load(str(out))
     meta = {p.key: p.value for p in onnx.load(str(fp32_path)).metadata_props}
     meta["precision"] = "int8"
     meta["int8_weight_bits"] = str(bits)
+    meta["int8_plan"] = plan
     onnx.helper.set_model_props(model, meta)
     onnx.save(model, str(out))
+    return nodes
 
 
 def action_error(reference: object, candidate: object, observations: Mapping[str, np.ndarray]) -> ActionError:
@@ -147,19 +192,26 @@ class QuantSummary:
     error: ActionError
     seconds: float
     weight_bits: int = 8
+    plan: str = PLANS[0]
+    """The kept plan (:data:`PLANS`)."""
+    rejected: tuple[tuple[str, float], ...] = ()
+    """(plan, p99 action error in mm) of each plan tried before the kept one."""
 
     def line(self) -> str:
         e = self.error
-        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB, {self.weight_bits}-bit weights; "
-                f"action error against fp32 over "
+        what = "image trunk" if self.plan == "trunk" else "image trunk but its first convolution"
+        tried = "".join(f"; plan '{plan}' had p99 {p99:.3f} mm" for plan, p99 in self.rejected)
+        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB, {self.weight_bits}-bit weights, "
+                f"{what} in int8; action error against fp32 over "
                 f"{e.samples} test-split observations: max {e.max_mm:.3f} mm, p99 {e.p99_mm:.3f} mm, "
-                f"mean {e.mean_mm:.4f} mm ({self.seconds:.1f} s)")
+                f"mean {e.mean_mm:.4f} mm{tried} ({self.seconds:.1f} s)")
 
 
 def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
     """The int8 export of the fp32 ONNX policy ``fp32_path`` at ``out`` (atomically), calibrated
-    on ``data``'s training split and checked on its test split; :class:`PihError` when the
-    action error exceeds :data:`INT8_P99_TOLERANCE_MM`."""
+    on ``data``'s training split and checked on its test split: the first plan of :data:`PLANS`
+    whose p99 action error is within :data:`INT8_P99_TOLERANCE_MM`; :class:`PihError` (``out``
+    untouched) when none is."""
     from pih.export import OnnxPolicy
     from pih.io import atomic_path
 
@@ -169,10 +221,17 @@ def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
     calibration = recorded_observations(data, "train", keys, CALIBRATION_SAMPLES)
     check = recorded_observations(data, "test", keys, CHECK_SAMPLES)
     bits = int8_weight_bits()
+    rejected: list[tuple[str, float]] = []
     with atomic_path(out) as tmp:
-        quantize_int8(fp32_path, tmp, calibration, bits)
-        error = action_error(reference, OnnxPolicy(tmp), check)
-        if not error.p99_mm <= INT8_P99_TOLERANCE_MM:
-            raise PihError(f"int8 export disagrees with fp32: p99 action error {error.p99_mm:.3f} mm > "
-                           f"{INT8_P99_TOLERANCE_MM} mm on {error.samples} test-split observations; keep fp32")
-    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start, bits)
+        for plan in PLANS:
+            quantize_int8(fp32_path, tmp, calibration, bits, plan)
+            error = action_error(reference, OnnxPolicy(tmp), check)
+            if error.p99_mm <= INT8_P99_TOLERANCE_MM:
+                break
+            rejected.append((plan, error.p99_mm))
+        else:
+            tried = ", ".join(f"{p99:.3f} mm ({plan})" for plan, p99 in rejected)
+            raise PihError(f"int8 export disagrees with fp32: p99 action error {tried} > {INT8_P99_TOLERANCE_MM} mm "
+                           f"on {error.samples} test-split observations; keep fp32")
+    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start, bits, plan,
+                        tuple(rejected))
