@@ -37,7 +37,8 @@ observations (the test split) in millimetres, and a result whose 99th-percentile
 exceeds :data:`INT8_P99_TOLERANCE_MM` is not kept. :func:`quantize_policy` tries the plans of
 :data:`PLANS` in order and keeps the first within the tolerance: the whole trunk in int8, then the
 trunk with its first convolution in fp32 (its input, the normalised image, is quantised per tensor
-over three channels: on the AVX2 VM that input's error alone took 1.7's p99 from 0.16 to 0.24 mm).
+over three channels: on the AVX2 VM that input's error alone took 1.7's p99 from 0.16 to 0.24 mm;
+the fallback costs about 0.3 ms a call there, 3.59 against 3.27 ms p50 on both cores).
 A controller neither plan fits, or one without an image, is refused with one line. The file's
 metadata names the plan (``int8_plan``). The closed-loop check is a paired evaluation (``pih eval
 --onnx`` of both files with one seed: same initial conditions).
