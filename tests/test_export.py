@@ -442,6 +442,28 @@ def test_int8_export_keeps_the_first_plan_within_tolerance_and_refuses_when_none
     assert sorted(p.name for p in tmp_path.iterdir()) == ["deployed.onnx", "fallback.onnx", "first.onnx"]
 
 
+def test_an_int8_file_quantised_as_a_whole_graph_warns_that_it_clamps_forces(trained: dict, tmp_path: Path) -> None:
+    import onnx
+
+    from pih.export import OnnxPolicy
+    from pih.quantize import quantize_int8, recorded_observations
+
+    source = trained["onnx"]["resnet+ft-feat"]
+    current = tmp_path / "current.onnx"
+    quantize_int8(source, current, recorded_observations(trained["demos"], "train", ("image", "ft"), 16))
+    model = onnx.load(str(current))
+    kept = [p for p in model.metadata_props if p.key != "int8_plan"]  # as files before the plans were
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    older = tmp_path / "older.onnx"
+    onnx.save(model, str(older))
+    for path, warns in ((current, False), (older, True), (source, False)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            OnnxPolicy(path, threads=1)
+        assert any("clamps the F/T input" in str(w.message) for w in caught) == warns, path
+
+
 def test_int8_export_of_a_controller_without_an_image_is_refused_in_one_line(trained: dict, tmp_path: Path,
                                                                            capsys: pytest.CaptureFixture) -> None:
     from pih.cli import main

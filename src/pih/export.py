@@ -300,6 +300,7 @@ class OnnxPolicy:
         """``fp32`` (:func:`export`) or ``int8`` (:mod:`pih.quantize`)."""
         if self.precision == "int8":
             _warn_if_int8_saturates(self.path, self.metadata)
+            _warn_if_int8_clamps_forces(self.path, self.metadata)
 
     @property
     def env_config(self) -> dict:
@@ -360,6 +361,16 @@ def _warn_if_int8_saturates(path: Path, metadata: Mapping[str, Any]) -> None:
     if str(metadata.get("int8_weight_bits", "8")) == "8" and int8_weight_bits() == 7:
         warnings.warn(f"{path}: int8 weights at 8 bits on a CPU without VNNI, whose int8 kernels may saturate; "
                       "export it again on this machine (7-bit weights)", RuntimeWarning, stacklevel=3)
+
+
+def _warn_if_int8_clamps_forces(path: Path, metadata: Mapping[str, Any]) -> None:
+    """Warn when an int8 file was quantised as a whole graph (files before ``int8_plan``), which
+    clamps its F/T input to the range of the demonstrations it was calibrated on
+    (:mod:`pih.quantize`)."""
+    if "int8_plan" not in metadata:
+        warnings.warn(f"{path}: int8 file quantised as a whole graph, which clamps the F/T input to the "
+                      "demonstrations' range (in closed loop it lost 5 points of full insertion on the AVX2 VM); "
+                      "export it again (the image trunk alone in int8)", RuntimeWarning, stacklevel=3)
 
 
 def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
