@@ -188,7 +188,7 @@ def test_a_closure_is_called_and_its_loss_returned():
             loss.backward()
             return loss
 
-        losses = [float(opt.step(closure)) for _ in range(3)]
+        losses = [float(opt.step(closure).detach()) for _ in range(3)]
         results.append((losses, [p.detach().clone() for p in net.parameters()]))
     assert results[0][0] == results[1][0] and len(set(results[0][0])) == 3  # evaluated at each step's weights
     assert all(torch.equal(a, b) for a, b in zip(results[0][1], results[1][1]))
