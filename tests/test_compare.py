@@ -131,3 +131,63 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
     kept.write_text("earlier")
     assert main(["compare", str(a), str(tmp_path / "missing"), "--out", str(kept)]) == 2
     assert kept.read_text() == "earlier"
+
+
+# ------------------------------------------------------------------ evaluation records
+def _eval_file(path: Path, outcomes: list[str], reset_seeds: list[int] | None = None, policy: str = "resnet+ft-feat") -> str:
+    """A `pih eval --json` record at ``path`` whose episodes end in ``outcomes`` (one per episode)."""
+    seeds = RESET_SEEDS if reset_seeds is None else reset_seeds
+    path.write_text(json.dumps({"format": "pih-eval", "format_version": 1, "policy": policy, "settings": {"seed": 1},
+                                "episodes": [{"episode": i, "seed": seeds[i], "outcome": o}
+                                             for i, o in enumerate(outcomes)]}))
+    return str(path)
+
+
+def test_two_policies_records_pair_episode_by_episode_per_training_seed(tmp_path: Path, capsys) -> None:
+    from pih.study.compare_evals import compare_evaluations, load_evaluations
+
+    rng = np.random.default_rng(5)
+    a_full = rng.random((3, EPISODES)) < 0.8
+    b_full = a_full & (rng.random((3, EPISODES)) < 0.85)  # B loses some of A's insertions, to force aborts
+    a_files, b_files = [], []
+    for s in range(3):
+        a_files.append(_eval_file(tmp_path / f"fp32_{s}.json", ["full" if f else "touch" for f in a_full[s]]))
+        b_files.append(_eval_file(tmp_path / f"int8_{s}.json", ["full" if f else "force_abort" for f in b_full[s]]))
+    c = compare_evaluations(load_evaluations(",".join(a_files)), load_evaluations(",".join(b_files)))
+    want = stats.paired_effect(b_full.astype(float), a_full.astype(float))
+    assert c.effect == want and want.effect < 0 and (c.effect.seeds, c.effect.initial_conditions) == (3, EPISODES)
+    assert c.outcomes_a["touch"] == pytest.approx(100 * (1 - a_full.mean()))
+    assert c.outcomes_b["force_abort"] == pytest.approx(100 * (1 - b_full.mean())) and c.outcomes_a["force_abort"] == 0
+    out = tmp_path / "cmp.md"
+    assert main(["compare", ",".join(a_files), ",".join(b_files), "--out", str(out), "--json", str(tmp_path / "c.json")]) == 0
+    printed = capsys.readouterr().out
+    assert f"**B - A {want.effect:+.1f}** [{want.low:+.1f}, {want.high:+.1f}]" in printed and out.read_text() in printed
+    assert json.loads((tmp_path / "c.json").read_text())["b_minus_a"]["effect"] == pytest.approx(want.effect)
+    assert printed.strip().splitlines()[-1].startswith("compare: B - A")
+
+
+@pytest.mark.parametrize("case, message", [
+    ("seeds differ", "starts from another initial condition"),
+    ("episodes differ", "has 10 episodes and"),
+    ("sides differ", "A has 2 evaluation record(s) and B 1"),
+    ("mixed", "not one of each"),
+    ("not a record", "is not a `pih eval --json` record"),
+    ("missing", "does not exist"),
+])
+def test_unpaired_or_foreign_evaluation_records_are_one_line_and_exit_2(tmp_path: Path, capsys, case: str,
+                                                                        message: str) -> None:
+    a = _eval_file(tmp_path / "a.json", ["full"] * EPISODES)
+    b = {"seeds differ": lambda: _eval_file(tmp_path / "b.json", ["full"] * EPISODES, [7] * EPISODES),
+         "episodes differ": lambda: _eval_file(tmp_path / "b.json", ["full"] * (EPISODES - 1)),
+         "sides differ": lambda: _eval_file(tmp_path / "b.json", ["full"] * EPISODES),
+         "mixed": lambda: str(_study(tmp_path / "study", {("1.1", "random", 0): [1] * EPISODES})),
+         "not a record": lambda: str((tmp_path / "results.json").write_text('{"networks": []}') and tmp_path / "results.json"),
+         "missing": lambda: str(tmp_path / "nowhere.json")}[case]()
+    if case == "sides differ":
+        a = f"{a},{a}"
+    out = tmp_path / "kept.md"
+    out.write_text("an earlier comparison")
+    code = main(["compare", a, b, "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert out.read_text() == "an earlier comparison"

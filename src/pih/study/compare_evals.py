@@ -1,0 +1,144 @@
+"""Two policies' evaluation records side by side, paired (``pih compare A.json B.json``).
+
+``pih eval --json`` records each episode's reset ``seed``, derived from the evaluation seed and
+the episode's index, so two evaluations with the same seed and episode count start every
+insertion from the same initial condition: the fp32 and int8 files of one checkpoint, or a
+checkpoint and its exported file. Each side may be several records (one per training seed, in the
+same order on both sides): the two-stage bootstrap of :mod:`pih.study.stats` then resamples the
+seeds and, within them, the initial conditions, as the study's questions do.
+
+The pairing is checked, not assumed: each record pair must hold the same episodes from the same
+reset seeds, else :class:`PihError` names the first that differs. Besides full insertion, the
+other outcome classes of both sides are reported (a reduced-precision policy that fails differently,
+by force aborts rather than timeouts, is worth seeing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from pih.envs.outcomes import OUTCOMES
+from pih.errors import PihError
+from pih.io import read_json
+from pih.study import stats
+
+EVAL_FORMAT = "pih-eval"
+"""The ``format`` of a ``pih eval --json`` record."""
+
+
+@dataclass(frozen=True)
+class EvalRecord:
+    """What :func:`compare_evaluations` reads of one ``pih eval --json`` record."""
+
+    path: Path
+    policy: str
+    settings: dict[str, Any]
+    episodes: list[dict]
+    """Episodes in index order: ``episode``, reset ``seed``, ``outcome``."""
+
+
+@dataclass(frozen=True)
+class EvalComparison:
+    """Everything ``pih compare`` reports of two evaluation groups."""
+
+    a: tuple[EvalRecord, ...]
+    b: tuple[EvalRecord, ...]
+    effect: stats.PairedEffect
+    """``a`` of the effect is side B, ``b`` side A: ``effect.effect`` is B - A in points."""
+    outcomes_a: dict[str, float]
+    """Percent of side A's episodes per outcome class (:data:`pih.envs.outcomes.OUTCOMES`)."""
+    outcomes_b: dict[str, float]
+
+    def line(self) -> str:
+        """One summary line."""
+        e = self.effect
+        return (f"B - A {e.effect:+.1f} points [{e.low:+.1f}, {e.high:+.1f}] over {e.n} paired insertions "
+                f"({e.seeds} record pair(s) x {e.initial_conditions}); A {e.b_full:.1f} %, B {e.a_full:.1f} %, "
+                f"McNemar p = {e.p_exact:.2g}")
+
+
+def is_eval_side(arg: str) -> bool:
+    """Whether a ``pih compare`` argument names evaluation records (``.json`` files, comma-separated)
+    rather than a study folder."""
+    return all(part.strip().endswith(".json") for part in arg.split(","))
+
+
+def load_evaluations(arg: str) -> tuple[EvalRecord, ...]:
+    """The records of one side: ``arg`` is one ``pih eval --json`` file or several, comma-separated
+    (one per training seed); :class:`PihError` when one is missing or not an evaluation record."""
+    records = []
+    for part in (p.strip() for p in arg.split(",")):
+        path = Path(part)
+        doc = read_json(path, "evaluation record")
+        if not isinstance(doc, dict) or doc.get("format") != EVAL_FORMAT or not isinstance(doc.get("episodes"), list):
+            raise PihError(f"{path} is not a `pih eval --json` record (format {EVAL_FORMAT!r} with episodes)")
+        try:
+            episodes = sorted(({"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"])}
+                               for e in doc["episodes"]), key=lambda e: e["episode"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
+        if not episodes:
+            raise PihError(f"{path} holds no episodes")
+        records.append(EvalRecord(path, str(doc.get("policy", "?")), dict(doc.get("settings") or {}), episodes))
+    return tuple(records)
+
+
+def _check_pairs(a: Sequence[EvalRecord], b: Sequence[EvalRecord]) -> None:
+    if len(a) != len(b):
+        raise PihError(f"A has {len(a)} evaluation record(s) and B {len(b)}: give one per training seed on each side, "
+                       "in the same order")
+    for ra, rb in zip(a, b):
+        if len(ra.episodes) != len(rb.episodes):
+            raise PihError(f"{ra.path} has {len(ra.episodes)} episodes and {rb.path} {len(rb.episodes)}: "
+                           "evaluate both with the same --episodes and --seed")
+        for ea, eb in zip(ra.episodes, rb.episodes):
+            if (ea["episode"], ea["seed"]) != (eb["episode"], eb["seed"]):
+                raise PihError(f"{ra.path} and {rb.path}: episode {ea['episode']} starts from another initial "
+                               "condition; evaluate both with the same --seed")
+
+
+def _outcome_percent(records: Sequence[EvalRecord]) -> dict[str, float]:
+    outcomes = [e["outcome"] for r in records for e in r.episodes]
+    return {o: 100.0 * outcomes.count(o) / len(outcomes) for o in OUTCOMES}
+
+
+def _full(records: Sequence[EvalRecord]) -> np.ndarray:
+    """Full insertions (1) and the rest (0), (records, episodes)."""
+    return np.array([[e["outcome"] == "full" for e in r.episodes] for r in records], dtype=float)
+
+
+def _names(records: Sequence[EvalRecord]) -> str:
+    return ", ".join(f"`{r.path}` ({r.policy})" for r in records)
+
+
+def compare_evaluations(a: Sequence[EvalRecord], b: Sequence[EvalRecord],
+                        resamples: int = stats.RESAMPLES) -> EvalComparison:
+    """Pair side A's records with side B's, record by record and episode by episode; B - A."""
+    _check_pairs(a, b)
+    effect = stats.paired_effect(_full(b), _full(a), resamples)
+    return EvalComparison(tuple(a), tuple(b), effect, _outcome_percent(a), _outcome_percent(b))
+
+
+def evaluations_markdown(c: EvalComparison) -> str:
+    """The comparison as Markdown: both sides, the paired change and each side's outcome classes."""
+    e = c.effect
+    out = ["# Evaluation B against evaluation A (B - A, paired)", "", f"- A: {_names(c.a)}", f"- B: {_names(c.b)}", "",
+           f"{e.n} paired insertions ({e.seeds} record pair(s) x {e.initial_conditions} initial conditions): "
+           f"A {e.b_full:.1f} %, B {e.a_full:.1f} %, **B - A {e.effect:+.1f}** [{e.low:+.1f}, {e.high:+.1f}] points, "
+           "two-stage bootstrap (record pairs, then initial conditions), 95 % "
+           f"(B only {e.a_only}, A only {e.b_only}; McNemar p = {e.p_exact:.2g}).", "",
+           "| Side | " + " | ".join(f"{o} %" for o in OUTCOMES) + " |", "|---|" + "---|" * len(OUTCOMES)]
+    for side, percent in (("A", c.outcomes_a), ("B", c.outcomes_b)):
+        out.append(f"| {side} | " + " | ".join(f"{percent[o]:.1f}" for o in OUTCOMES) + " |")
+    return "\n".join(out) + "\n"
+
+
+def evaluations_json(c: EvalComparison) -> dict:
+    """The comparison as a JSON-able dict (``pih compare --json``)."""
+    return {"format": "pih-compare-evals", "format_version": 1, "a": [str(r.path) for r in c.a],
+            "b": [str(r.path) for r in c.b], "b_minus_a": c.effect.to_dict(),
+            "outcomes_percent": {"a": c.outcomes_a, "b": c.outcomes_b}}
