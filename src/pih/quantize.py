@@ -12,9 +12,9 @@ Weights take 8 bits where the CPU has an exact int8 dot product (VNNI or AMX), 7
 (ONNX Runtime's ``reduce_range``): without VNNI, x86 int8 kernels sum pairs of uint8 x int8
 products in saturating 16-bit lanes (``vpmaddubsw``), and full-range weights overflow them. On the
 AVX2-only development VM (AMD EPYC, 2026-12-17) full range gave a p99 action error of 0.210 mm on
-the export test's checkpoint, 7 bits 0.154 mm (whole-graph files, before the plans below). The choice (:func:`int8_weight_bits`) is the
-exporting machine's, made for the CPU the policy will run on when that is the same one, and is
-recorded in the file's metadata (``int8_weight_bits``).
+the export test's checkpoint, 7 bits 0.154 mm (whole-graph files, before the plans below). The
+choice (:func:`int8_weight_bits`) is the exporting machine's, made for the CPU the policy will run
+on when that is the same one, and is recorded in the file's metadata (``int8_weight_bits``).
 
 ``bf16`` is not offered: ONNX Runtime's CPU execution provider has no bfloat16 arithmetic
 kernels (a bf16 graph with compute ops fails to load; onnxruntime issue #28768), so a bf16 ONNX
