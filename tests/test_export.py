@@ -291,7 +291,7 @@ def test_int8_export_is_calibrated_on_the_training_data_and_close_to_fp32(traine
 
     out = tmp_path / "int8.onnx"
     assert main(["export", "--checkpoint", str(trained["runs"]["resnet+ft-feat"]), "--out", str(out),
-                 "--precision", "int8"]) == 0
+                 "--precision", "int8", "--closed-loop", "0"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[-1].startswith("int8: ") and "action error against fp32" in lines[-1]
     int8, fp32 = OnnxPolicy(out), OnnxPolicy(trained["onnx"]["resnet+ft-feat"])
@@ -462,6 +462,64 @@ def test_an_int8_file_quantised_as_a_whole_graph_warns_that_it_clamps_forces(tra
             warnings.simplefilter("always")
             OnnxPolicy(path, threads=1)
         assert any("clamps the F/T input" in str(w.message) for w in caught) == warns, path
+
+
+def test_the_closed_loop_check_pairs_the_two_files_rollouts_from_the_same_starts(trained: dict, tmp_path: Path) -> None:
+    from pih.closed_loop_check import EVAL_SEED, closed_loop_check
+    from pih.evaluate import EvalSettings, evaluate
+    from pih.export import OnnxSource
+    from pih.quantize import quantize_policy
+    from pih.study import stats
+
+    fp32 = trained["onnx"]["resnet+ft-feat"]
+    int8 = quantize_policy(fp32, tmp_path / "int8.onnx", trained["demos"]).out
+    check = closed_loop_check(fp32, int8, episodes=6, workers=1)
+    settings = EvalSettings(episodes=6, hole="random", seed=EVAL_SEED, batch=6)  # goal independent: hole random
+    full = [np.array([[e["outcome"] == "full" for e in evaluate(OnnxSource(Path(p)), settings)["episodes"]]], float)
+            for p in (fp32, int8)]
+    assert check.hole == "random" and check.effect == stats.paired_effect(full[1], full[0])
+    assert check.line().startswith("closed loop, 6 paired insertions (hole random, seed 1): ")
+
+
+def test_an_int8_file_that_loses_in_closed_loop_is_not_written(trained: dict, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    """The int8 file reaches --out only when the closed-loop check keeps it (its result scripted
+    here, from the paired outcomes of a 1.4-like loss and of a tie); --closed-loop 0 skips it."""
+    import pih.closed_loop_check as gate
+    from pih.cli import main
+    from pih.export import OnnxPolicy
+    from pih.study import stats
+
+    calls = []
+
+    def scripted(fp32_full: list[int], int8_full: list[int]):
+        def check(reference: Path, candidate: Path, episodes: int = 100, **_: object) -> gate.ClosedLoopCheck:
+            assert OnnxPolicy(reference).precision == "fp32" and OnnxPolicy(candidate).precision == "int8"
+            calls.append(episodes)
+            effect = stats.paired_effect(np.array([int8_full], float), np.array([fp32_full], float))
+            return gate.ClosedLoopCheck(effect, "random", (40.0, 57.0))
+        return check
+
+    argv = ["export", "--checkpoint", str(trained["runs"]["resnet+ft-feat"]), "--precision", "int8", "--force"]
+    out = tmp_path / "robot.onnx"
+    out.write_bytes(b"the policy on the robot")
+    monkeypatch.setattr(gate, "closed_loop_check", scripted([1] * 6 + [0] * 4, [1, 1, 0, 0, 0, 0, 0, 0, 0, 0]))
+    assert main([*argv, "--out", str(out), "--closed-loop", "10"]) == 2
+    printed, err = capsys.readouterr()
+    assert "int8 - fp32 -40.0 points" in printed.splitlines()[-1] and "more than 3 points lost" in printed
+    assert len(err.strip().splitlines()) == 1 and "loses in closed loop: -40.0 points" in err and "keep fp32" in err
+    assert out.read_bytes() == b"the policy on the robot" and calls == [10]
+
+    monkeypatch.setattr(gate, "closed_loop_check", scripted([1, 0] * 5, [0, 1] * 5))
+    assert main([*argv, "--out", str(out)]) == 0  # the default: 100 insertions
+    assert calls == [10, 100] and OnnxPolicy(out).precision == "int8"
+    assert ": kept" in capsys.readouterr().out
+    assert main([*argv, "--out", str(tmp_path / "unchecked.onnx"), "--closed-loop", "0"]) == 0 and calls == [10, 100]
+    for bad, message in ((["--closed-loop", "-1"], "--closed-loop must be 0"),
+                         (["--precision", "fp32", "--closed-loop", "10"], "checks an int8 file")):
+        assert main([*argv, "--out", str(tmp_path / "x.onnx"), *bad]) == 2
+        assert message in capsys.readouterr().err and not (tmp_path / "x.onnx").exists()
 
 
 def test_int8_export_of_a_controller_without_an_image_is_refused_in_one_line(trained: dict, tmp_path: Path,

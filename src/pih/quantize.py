@@ -40,9 +40,10 @@ trunk with its first convolution in fp32 (its input, the normalised image, is qu
 over three channels: on the AVX2 VM that input's error alone took 1.7's p99 from 0.16 to 0.24 mm;
 the fallback costs about 0.3 ms a call there, 3.59 against 3.27 ms p50 on both cores).
 A controller neither plan fits, or one without an image, is refused with one line. The file's
-metadata names the plan (``int8_plan``). The closed-loop check is a paired evaluation: ``pih eval
---onnx`` of both files with one seed (the same initial conditions), then ``pih compare FP32.json
-INT8.json`` (:mod:`pih.study.compare_evals`).
+metadata names the plan (``int8_plan``). Passing this check is not enough to deploy: ``pih export
+--precision int8`` also checks the file in closed loop (:mod:`pih.closed_loop_check`), and by hand
+it is ``pih eval --onnx`` of both files with one seed (the same initial conditions), then ``pih
+compare FP32.json INT8.json`` (:mod:`pih.study.compare_evals`).
 """
 
 from __future__ import annotations

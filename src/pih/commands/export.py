@@ -25,6 +25,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "(bf16: ONNX Runtime's CPU provider has no bf16 kernels)")
     p.add_argument("--calibration-data", type=Path, default=None,
                    help="demonstration file for int8 calibration and its check (default: the checkpoint's own)")
+    p.add_argument("--closed-loop", type=int, default=None, metavar="N",
+                   help="int8: insertions of the closed-loop check, the int8 and fp32 files rolled out from the same "
+                        "initial conditions; the int8 file is written only if it loses at most 3 points of full "
+                        "insertion (default 100; 0 skips the check)")
     p.set_defaults(func=run)
     return p
 
@@ -45,19 +49,36 @@ def _calibration_data(args: argparse.Namespace) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Export as ``args`` say; print one summary line per file written; exit status 0."""
+    import shutil
     import tempfile
 
+    from pih.closed_loop_check import EPISODES, closed_loop_check
+    from pih.errors import PihError
     from pih.export import _check_out, export
+    from pih.io import atomic_path
 
     if args.precision == "fp32":
+        if args.closed_loop is not None:
+            raise PihError("--closed-loop checks an int8 file against fp32; the fp32 file equals PyTorch to 1e-5 m")
         print(export(args.checkpoint, args.out, force=args.force).line())
         return 0
     from pih.quantize import quantize_policy
 
+    episodes = EPISODES if args.closed_loop is None else args.closed_loop
+    if episodes < 0:
+        raise PihError(f"--closed-loop must be 0 (no check) or a number of insertions, not {episodes}")
     _check_out(args.out, args.force)
     data = _calibration_data(args)
     with tempfile.TemporaryDirectory(prefix="pih-export-") as tmp:
-        fp32 = Path(tmp) / "fp32.onnx"
+        fp32, int8 = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         print(export(args.checkpoint, fp32).line().replace(str(fp32), "(fp32 reference)"))
-        print(quantize_policy(fp32, args.out, data).line())
+        print(quantize_policy(fp32, int8, data).line().replace(str(int8), str(args.out)))
+        if episodes:
+            check = closed_loop_check(fp32, int8, episodes)
+            print(check.line())
+            if not check.passed:
+                raise PihError(f"int8 export loses in closed loop: {check.effect.effect:+.1f} points of full insertion "
+                               f"against fp32 over {check.effect.n} paired insertions; keep fp32")
+        with atomic_path(args.out) as out:
+            shutil.copyfile(int8, out)
     return 0
