@@ -20,8 +20,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--out", type=Path, default=Path("policy.onnx"), help="ONNX file to write (default policy.onnx)")
     p.add_argument("--force", action="store_true", help="replace an existing --out file")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
-                   help="fp32 (default), or int8: ONNX Runtime static quantisation calibrated on the training "
-                        "split of the checkpoint's demonstrations, checked against fp32 on its test split "
+                   help="fp32 (default), or int8: ONNX Runtime static quantisation of the image trunk (the F/T "
+                        "and tip path and the head stay fp32), calibrated on the training split of the checkpoint's "
+                        "demonstrations, checked against fp32 on its test split and in closed loop (--closed-loop) "
                         "(bf16: ONNX Runtime's CPU provider has no bf16 kernels)")
     p.add_argument("--calibration-data", type=Path, default=None,
                    help="demonstration file for int8 calibration and its check (default: the checkpoint's own)")
