@@ -125,7 +125,7 @@ def int8_error_figure(onnx_path: Path, int8_path: Path, demos: Path) -> Figure:
     return Figure("int8 action error p99 against fp32 (recorded test-split observations)", error.p99_mm, "mm",
                   f"<= {INT8_P99_TOLERANCE_MM}", error.p99_mm <= INT8_P99_TOLERANCE_MM,
                   f"max {error.max_mm:.3f} mm, mean {error.mean_mm:.4f} mm over {error.samples} observations; "
-                  f"plan {int8.metadata.get('int8_plan')}, {int8.metadata.get('int8_weight_bits')}-bit weights")
+                  f"plan {int8.metadata.get('int8_plan')}, {int8.metadata.get('int8_weights')} weights")
 
 
 def compiled_path(policy, rows: list) -> tuple[Act, float]:

@@ -18,10 +18,10 @@ def test_doctor_reports_a_working_render_versions_and_caches(capsys: pytest.Capt
     for needle in ("mujoco", "torch", "gymnasium", "threads", "CUDA", "cache"):
         assert needle in out, needle
     from pih.cpu import describe, native_bf16
-    from pih.quantize import int8_weight_bits
+    from pih.quantize import int8_weights
 
     cpu = next(line for line in out.splitlines() if line.startswith("cpu "))
-    assert describe() in cpu and f"{int8_weight_bits()}-bit weights" in cpu  # the choices this CPU makes
+    assert describe() in cpu and f"int8 exports: {int8_weights()} weights" in cpu  # the choices this CPU makes
     assert ("pre-training under bf16 autocast" if native_bf16() else "pre-training in fp32") in cpu
     assert os.environ["PIH_CACHE_DIR"] in out
 

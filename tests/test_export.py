@@ -306,54 +306,65 @@ def test_int8_export_is_calibrated_on_the_training_data_and_close_to_fp32(traine
     assert 0 < error.p99_mm <= INT8_P99_TOLERANCE_MM  # reduced precision: close, not equal
 
 
-def _int8_weight_range(path: Path) -> int:
-    """Largest |int8 weight| over the quantised file's weight initialisers."""
-    import onnx
-    from onnx import numpy_helper
-
-    values = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer if t.data_type == onnx.TensorProto.INT8]
-    assert values, "no int8 weights"
-    return max(int(np.abs(v.astype(np.int32)).max()) for v in values)
-
-
-def test_int8_weight_bits_follow_the_cpus_int8_dot_product(tmp_path: Path) -> None:
+def test_int8_weights_follow_the_cpus_int8_dot_product(tmp_path: Path) -> None:
     from pih.cpu import cpu_flags
-    from pih.quantize import int8_weight_bits
+    from pih.quantize import int8_weights
 
-    assert int8_weight_bits(frozenset({"avx2", "fma"})) == 7  # saturating 16-bit pair sums: 7-bit weights
-    assert int8_weight_bits(frozenset({"avx2", "avx512f", "avx512_vnni"})) == 8
-    assert int8_weight_bits(frozenset({"avx2", "avx_vnni"})) == 8 and int8_weight_bits(frozenset({"amx_int8"})) == 8
-    assert int8_weight_bits(frozenset()) == 7  # unknown CPU: the safe range
+    assert int8_weights(frozenset({"avx2", "fma"})) == "uint8"  # saturating uint8 x int8 pair sums
+    assert int8_weights(frozenset({"avx2", "avx512f", "avx512_vnni"})) == "int8"
+    assert int8_weights(frozenset({"avx2", "avx_vnni"})) == "int8" and int8_weights(frozenset({"amx_int8"})) == "int8"
+    assert int8_weights(frozenset()) == "uint8"  # unknown CPU: the kernels that cannot saturate
     info = tmp_path / "cpuinfo"
     info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512_vnni\n\nprocessor\t: 1\n")
     assert cpu_flags(info) == frozenset({"fpu", "sse2", "avx2", "avx512_vnni"})
     assert cpu_flags(tmp_path / "missing") == frozenset()
 
 
-def test_int8_weights_take_the_bits_the_file_records(trained: dict, tmp_path: Path) -> None:
+def _weight_initialisers(path: Path) -> dict[int, list[np.ndarray]]:
+    """The quantised file's 8-bit weight initialisers by ONNX data type (INT8 or UINT8)."""
+    import onnx
+    from onnx import numpy_helper
+
+    found: dict[int, list[np.ndarray]] = {}
+    for t in onnx.load(str(path)).graph.initializer:
+        if t.data_type in (onnx.TensorProto.INT8, onnx.TensorProto.UINT8) and len(t.dims) == 4:  # conv weights
+            found.setdefault(t.data_type, []).append(numpy_helper.to_array(t))
+    return found
+
+
+def test_int8_weights_take_the_type_the_file_records(trained: dict, tmp_path: Path) -> None:
     """The export's default is this machine's choice, recorded in the file; the other choice reaches
-    ONNX Runtime too: 7-bit weights stay within [-64, 64], 8-bit ones reach 127 (per-channel min/max)."""
+    ONNX Runtime too: full-range signed weights (per-channel min/max reaches 127) or unsigned ones,
+    and a signed file warns on a CPU whose int8 kernels saturate."""
+    import onnx
+
     from pih.export import OnnxPolicy
-    from pih.quantize import int8_weight_bits, quantize_int8, quantize_policy, recorded_observations
+    from pih.quantize import int8_weights, quantize_int8, quantize_policy, recorded_observations
 
     ours = quantize_policy(trained["onnx"]["resnet+ft-feat"], tmp_path / "ours.onnx", trained["demos"])
-    assert ours.weight_bits == int8_weight_bits() and f"{ours.weight_bits}-bit weights" in ours.line()
-    other_bits = {7: 8, 8: 7}[ours.weight_bits]
+    assert ours.weights == int8_weights() and f"{ours.weights} weights" in ours.line()
+    other_type = {"int8": "uint8", "uint8": "int8"}[ours.weights]
     other = tmp_path / "other.onnx"
     fp32 = OnnxPolicy(trained["onnx"]["resnet+ft-feat"])
     quantize_int8(trained["onnx"]["resnet+ft-feat"], other, recorded_observations(trained["demos"], "train", fp32.keys, 32),
-                  other_bits)
-    for path, bits in ((ours.out, ours.weight_bits), (other, other_bits)):
+                  other_type)
+    for path, weights in ((ours.out, ours.weights), (other, other_type)):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             metadata = OnnxPolicy(path, threads=1).metadata
-        assert metadata["int8_weight_bits"] == str(bits)
-        saturates = bits == 8 and int8_weight_bits() == 7  # the warning: re-export on this CPU
+        assert metadata["int8_weights"] == weights
+        saturates = weights == "int8" and int8_weights() == "uint8"  # the warning: re-export on this CPU
         assert any("saturate" in str(w.message) for w in caught) == saturates
-        top = _int8_weight_range(path)
-        assert (top <= 64) if bits == 7 else (top == 127)
-    with pytest.raises(ValueError, match="8 or 7 bits"):
-        quantize_int8(trained["onnx"]["resnet+ft-feat"], tmp_path / "x.onnx", {}, 6)
+        found = _weight_initialisers(path)
+        want = onnx.TensorProto.INT8 if weights == "int8" else onnx.TensorProto.UINT8
+        convolutions = 19 if metadata["int8_plan"] == "trunk-stem-fp32" else 20  # the trunk's (but its stem)
+        assert list(found) == [want] and len(found[want]) == convolutions
+        if weights == "int8":
+            assert max(int(np.abs(v.astype(np.int32)).max()) for v in found[want]) == 127
+        else:
+            assert min(int(v.min()) for v in found[want]) == 0 and max(int(v.max()) for v in found[want]) == 255
+    with pytest.raises(ValueError, match="int8 weights are one of"):
+        quantize_int8(trained["onnx"]["resnet+ft-feat"], tmp_path / "x.onnx", {}, "int7")
 
 
 def test_int8_plans_quantise_the_image_trunk_alone_so_forces_beyond_the_demonstrations_pass(

@@ -2,10 +2,11 @@
 
 An open-loop check (:func:`pih.quantize.action_error`, the test split's recorded observations)
 does not say how a controller behaves once its own actions choose the states it sees: on the
-AVX2 VM the int8 files of the `thorough` study's 1.4 (`resnet+ft`, raw F/T) passed it at every
-training seed (p99 0.15 to 0.20 mm) and inserted 42.0 % against fp32's 58.3 % in closed loop,
--16.3 points [-25.0, -8.7] over 300 paired insertions, force aborts 41 -> 57 %, while 1.7's
-(`resnet+ft-feat`) lost -1.7 [-5.3, +1.3]. So ``pih export --precision int8`` rolls both files out
+AVX2 VM the int8 files of the `thorough` study's 1.4 (`resnet+ft`, raw F/T), with the 7-bit
+weights of the time, passed it at every training seed (p99 0.15 to 0.20 mm) and inserted 42.0 %
+against fp32's 58.3 % in closed loop, -16.3 points [-25.0, -8.7] over 300 paired insertions,
+force aborts 41 -> 57 %, while 1.7's (`resnet+ft-feat`) lost -1.7 [-5.3, +1.3]; with uint8
+weights (:func:`pih.quantize.int8_weights`) the two gave +0.0 [-8.7, +8.0] and -0.3 [-3.7, +2.3]. So ``pih export --precision int8`` rolls both files out
 from the same initial conditions (:func:`closed_loop_check`, ``pih eval --onnx`` of each with one
 evaluation seed, the controller's own protocol) and keeps the int8 file only when its full
 insertion is within :data:`MARGIN_POINTS` of fp32's on the paired estimate

@@ -354,13 +354,15 @@ def _open_session(path: Path, options: Any):
 
 
 def _warn_if_int8_saturates(path: Path, metadata: Mapping[str, Any]) -> None:
-    """Warn when an int8 file with 8-bit weights (files before ``int8_weight_bits``: 8) runs on a
-    CPU whose int8 kernels sum in saturating 16-bit lanes (:func:`pih.quantize.int8_weight_bits`)."""
-    from pih.quantize import int8_weight_bits
+    """Warn when an int8 file with signed 8-bit weights (``int8_weights`` int8; before it,
+    ``int8_weight_bits`` 8 or absent) runs on a CPU whose uint8 x int8 kernels sum in saturating
+    16-bit lanes (:func:`pih.quantize.int8_weights`)."""
+    from pih.quantize import int8_weights
 
-    if str(metadata.get("int8_weight_bits", "8")) == "8" and int8_weight_bits() == 7:
-        warnings.warn(f"{path}: int8 weights at 8 bits on a CPU without VNNI, whose int8 kernels may saturate; "
-                      "export it again on this machine (7-bit weights)", RuntimeWarning, stacklevel=3)
+    signed8 = metadata.get("int8_weights", "int8" if str(metadata.get("int8_weight_bits", "8")) == "8" else "int8-7bit")
+    if signed8 == "int8" and int8_weights() == "uint8":
+        warnings.warn(f"{path}: signed 8-bit int8 weights on a CPU without VNNI, whose int8 kernels may saturate; "
+                      "export it again on this machine (uint8 weights)", RuntimeWarning, stacklevel=3)
 
 
 def _warn_if_int8_clamps_forces(path: Path, metadata: Mapping[str, Any]) -> None:

@@ -8,13 +8,19 @@ ones the controller meets. ONNX Runtime runs the quantised convolutions with its
 (AMX / VNNI where the CPU has them). The fp32 graph's uint8 image input, its casts and the
 normalisation stay as they are; only the image trunk is quantised (below).
 
-Weights take 8 bits where the CPU has an exact int8 dot product (VNNI or AMX), 7 bits elsewhere
-(ONNX Runtime's ``reduce_range``): without VNNI, x86 int8 kernels sum pairs of uint8 x int8
-products in saturating 16-bit lanes (``vpmaddubsw``), and full-range weights overflow them. On the
-AVX2-only development VM (AMD EPYC, 2026-12-17) full range gave a p99 action error of 0.210 mm on
-the export test's checkpoint, 7 bits 0.154 mm (whole-graph files, before the plans below). The
-choice (:func:`int8_weight_bits`) is the exporting machine's, made for the CPU the policy will run
-on when that is the same one, and is recorded in the file's metadata (``int8_weight_bits``).
+Weights are signed int8 where the CPU has an exact int8 dot product (VNNI or AMX) and unsigned
+uint8 elsewhere, 8 bits both (:func:`int8_weights`). Without VNNI, x86 kernels for uint8
+activations x int8 weights add pairs of products in saturating 16-bit lanes (``vpmaddubsw``), so
+full-range int8 weights overflow them; ONNX Runtime's uint8 x uint8 kernels widen to 16 bits
+first and sum exactly. Until 2026-12-17 evening such CPUs took 7-bit int8 weights
+(``reduce_range``) instead, and on the AVX2 VM those cost closed-loop insertions the open-loop
+check did not see: the `thorough` study's 1.4 (`resnet+ft`, raw F/T; image trunk in int8, 100
+paired insertions, hole random) lost -14 and -11 points at seeds 0 and 2 and -28 at seed 1 with the
+hole fixed, where uint8 weights gave +6, +3 and +3 (1.7 seed 0: +1), with the whole trunk within
+the 0.2 mm check (p99 0.16 to 0.19 mm, against 0.24 to 0.37 mm for 7 bits) for about 0.4 ms more
+a call on both cores (4.28 against 3.87 ms p50, alternated). The choice is the exporting machine's,
+made for the CPU the policy will run on when that is the same one, and is recorded in the file's
+metadata (``int8_weights``).
 
 ``bf16`` is not offered: ONNX Runtime's CPU execution provider has no bfloat16 arithmetic
 kernels (a bf16 graph with compute ops fails to load; onnxruntime issue #28768), so a bf16 ONNX
@@ -37,8 +43,8 @@ observations (the test split) in millimetres, and a result whose 99th-percentile
 exceeds :data:`INT8_P99_TOLERANCE_MM` is not kept. :func:`quantize_policy` tries the plans of
 :data:`PLANS` in order and keeps the first within the tolerance: the whole trunk in int8, then the
 trunk with its first convolution in fp32 (its input, the normalised image, is quantised per tensor
-over three channels: on the AVX2 VM that input's error alone took 1.7's p99 from 0.16 to 0.24 mm;
-the fallback costs about 0.3 ms a call there, 3.59 against 3.27 ms p50 on both cores).
+over three channels: on the AVX2 VM, with the 7-bit weights of the time, that input's error alone
+took 1.7's p99 from 0.16 to 0.24 mm; the fallback costs about 0.3 ms a call there).
 A controller neither plan fits, or one without an image, is refused with one line. The file's
 metadata names the plan (``int8_plan``). Passing this check is not enough to deploy: ``pih export
 --precision int8`` also checks the file in closed loop (:mod:`pih.closed_loop_check`), and by hand
@@ -117,13 +123,17 @@ class _Reader:
         return next(self._batches, None)
 
 
-def int8_weight_bits(flags: frozenset[str] | None = None) -> int:
-    """8 where the CPU has an exact int8 dot product (:func:`pih.cpu.exact_int8_dot`), else 7 (ONNX
-    Runtime's ``reduce_range``, which keeps the saturating 16-bit pair sums in range); ``flags``
-    default to this machine's (unknown counts as no VNNI)."""
+WEIGHT_TYPES: tuple[str, ...] = ("int8", "uint8")
+"""The weights' types an int8 export may take (:func:`int8_weights`)."""
+
+
+def int8_weights(flags: frozenset[str] | None = None) -> str:
+    """``int8`` where the CPU has an exact int8 dot product (:func:`pih.cpu.exact_int8_dot`), else
+    ``uint8`` (whose kernels do not saturate); ``flags`` default to this machine's (unknown counts
+    as no VNNI)."""
     from pih.cpu import exact_int8_dot
 
-    return 8 if exact_int8_dot(flags) else 7
+    return "int8" if exact_int8_dot(flags) else "uint8"
 
 
 def quantised_nodes(model_path: Path, plan: str) -> list[str]:
@@ -140,22 +150,22 @@ def quantised_nodes(model_path: Path, plan: str) -> list[str]:
     return [n.name for n in trunk]
 
 
-def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weight_bits: int | None = None,
+def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarray], weights: str | None = None,
                   plan: str = PLANS[0]) -> list[str]:
     """Write the int8 QDQ model of ``fp32_path`` to ``out`` (the caller makes it atomic), its
-    metadata kept with ``precision`` set to ``int8``, ``int8_weight_bits`` to the weights' range
-    (``weight_bits``: 8 or 7; default :func:`int8_weight_bits` of this machine) and ``int8_plan``
-    to ``plan``; returns the nodes it quantised. :class:`PihError` when the model has no image
-    trunk (nothing the plans quantise)."""
+    metadata kept with ``precision`` set to ``int8``, ``int8_weights`` to the weights' type
+    (``weights``: one of :data:`WEIGHT_TYPES`; default :func:`int8_weights` of this machine) and
+    ``int8_plan`` to ``plan``; returns the nodes it quantised. :class:`PihError` when the model has
+    no image trunk (nothing the plans quantise)."""
     import tempfile
 
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    bits = int8_weight_bits() if weight_bits is None else weight_bits
-    if bits not in (7, 8):
-        raise ValueError(f"int8 weights take 8 or 7 bits, not {bits}")
+    weights = int8_weights() if weights is None else weights
+    if weights not in WEIGHT_TYPES:
+        raise ValueError(f"int8 weights are one of {', '.join(WEIGHT_TYPES)}, not {weights!r}")
     with tempfile.TemporaryDirectory(prefix="pih-quant-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
@@ -164,12 +174,13 @@ def quantize_int8(fp32_path: Path, out: Path, calibration: Mapping[str, np.ndarr
             raise PihError(f"{fp32_path}: the controller has no image encoder, so int8 has nothing to quantise; "
                            "keep fp32")
         quantize_static(str(prepared), str(out), _Reader(calibration), quant_format=QuantFormat.QDQ,
-                        per_channel=True, reduce_range=bits == 7, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
+                        per_channel=True, reduce_range=False,
+                        weight_type=QuantType.QInt8 if weights == "int8" else QuantType.QUInt8, activation_type=QuantType.QUInt8,
                         calibrate_method=CalibrationMethod.MinMax, nodes_to_quantize=nodes)
     model = onnx.load(str(out))
     meta = {p.key: p.value for p in onnx.load(str(fp32_path)).metadata_props}
     meta["precision"] = "int8"
-    meta["int8_weight_bits"] = str(bits)
+    meta["int8_weights"] = weights
     meta["int8_plan"] = plan
     onnx.helper.set_model_props(model, meta)
     onnx.save(model, str(out))
@@ -194,7 +205,8 @@ class QuantSummary:
     file_bytes: int
     error: ActionError
     seconds: float
-    weight_bits: int = 8
+    weights: str = "int8"
+    """The weights' type (:data:`WEIGHT_TYPES`)."""
     plan: str = PLANS[0]
     """The kept plan (:data:`PLANS`)."""
     rejected: tuple[tuple[str, float], ...] = ()
@@ -204,7 +216,7 @@ class QuantSummary:
         e = self.error
         what = "image trunk" if self.plan == "trunk" else "image trunk but its first convolution"
         tried = "".join(f"; plan '{plan}' had p99 {p99:.3f} mm" for plan, p99 in self.rejected)
-        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB, {self.weight_bits}-bit weights, "
+        return (f"{self.precision}: {self.out} {self.file_bytes / 1e6:.1f} MB, {self.weights} weights, "
                 f"{what} in int8; action error against fp32 over "
                 f"{e.samples} test-split observations: max {e.max_mm:.3f} mm, p99 {e.p99_mm:.3f} mm, "
                 f"mean {e.mean_mm:.4f} mm{tried} ({self.seconds:.1f} s)")
@@ -223,11 +235,11 @@ def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
     keys = reference.keys
     calibration = recorded_observations(data, "train", keys, CALIBRATION_SAMPLES)
     check = recorded_observations(data, "test", keys, CHECK_SAMPLES)
-    bits = int8_weight_bits()
+    weights = int8_weights()
     rejected: list[tuple[str, float]] = []
     with atomic_path(out) as tmp:
         for plan in PLANS:
-            quantize_int8(fp32_path, tmp, calibration, bits, plan)
+            quantize_int8(fp32_path, tmp, calibration, weights, plan)
             error = action_error(reference, OnnxPolicy(tmp), check)
             if error.p99_mm <= INT8_P99_TOLERANCE_MM:
                 break
@@ -236,5 +248,5 @@ def quantize_policy(fp32_path: Path, out: Path, data: Path) -> QuantSummary:
             tried = ", ".join(f"{p99:.3f} mm ({plan})" for plan, p99 in rejected)
             raise PihError(f"int8 export disagrees with fp32: p99 action error {tried} > {INT8_P99_TOLERANCE_MM} mm "
                            f"on {error.samples} test-split observations; keep fp32")
-    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start, bits, plan,
+    return QuantSummary(out, "int8", out.stat().st_size, error, time.perf_counter() - start, weights, plan,
                         tuple(rejected))

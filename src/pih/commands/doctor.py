@@ -67,11 +67,11 @@ def run(args: argparse.Namespace) -> int:
     except ImportError:
         print("torch       not installed")
     from pih.cpu import describe, native_bf16
-    from pih.quantize import int8_weight_bits
+    from pih.quantize import int8_weights
 
     print(f"cpu         {os.cpu_count()} cores, {describe()}; bf16 in hardware: "
           f"{'yes (pre-training under bf16 autocast)' if native_bf16() else 'no (pre-training in fp32)'}; "
-          f"int8 exports: {int8_weight_bits()}-bit weights")
+          f"int8 exports: {int8_weights()} weights")
     root = cache_dir()
     print(f"cache       {root} ({_size(root) / 1e6:.1f} MB)")
     for sub in sorted(p for p in root.iterdir() if p.is_dir()):
