@@ -61,18 +61,14 @@ def closed_loop_check(reference: Path, candidate: Path, episodes: int = EPISODES
     random when it is goal independent, else fixed), and pair them."""
     from pih.evaluate import EvalSettings, evaluate, resolve_hole
     from pih.export import OnnxSource
-    from pih.study.compare_evals import EvalRecord, compare_evaluations
+    from pih.study.compare_evals import compare_evaluations, eval_record
     from pih.threads import parallel_workers
 
     sources = [OnnxSource(Path(reference)), OnnxSource(Path(candidate))]
     settings = EvalSettings(episodes=episodes, hole=resolve_hole("auto", sources[0]), seed=EVAL_SEED,
                             batch=min(BATCH, episodes))
-    records = []
-    for source in sources:
-        doc = evaluate(source, settings, workers=parallel_workers(workers), progress=progress)
-        episodes_ = [{"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"])}
-                     for e in doc["episodes"]]
-        records.append(EvalRecord(source.path, str(doc.get("policy", "?")), dict(doc.get("settings") or {}), episodes_))
-    comparison = compare_evaluations([records[0]], [records[1]])
+    records = [eval_record(evaluate(s, settings, workers=parallel_workers(workers), progress=progress), s.path)
+               for s in sources]
+    comparison = compare_evaluations(records[:1], records[1:])
     return ClosedLoopCheck(comparison.effect, str(settings.hole),
                            (comparison.outcomes_a["force_abort"], comparison.outcomes_b["force_abort"]))

@@ -359,8 +359,8 @@ def _warn_if_int8_saturates(path: Path, metadata: Mapping[str, Any]) -> None:
     16-bit lanes (:func:`pih.quantize.int8_weights`)."""
     from pih.quantize import int8_weights
 
-    signed8 = metadata.get("int8_weights", "int8" if str(metadata.get("int8_weight_bits", "8")) == "8" else "int8-7bit")
-    if signed8 == "int8" and int8_weights() == "uint8":
+    full_range_signed = metadata.get("int8_weights", "int8") == "int8" and str(metadata.get("int8_weight_bits", "8")) == "8"
+    if full_range_signed and int8_weights() == "uint8":
         warnings.warn(f"{path}: signed 8-bit int8 weights on a CPU without VNNI, whose int8 kernels may saturate; "
                       "export it again on this machine (uint8 weights)", RuntimeWarning, stacklevel=3)
 

@@ -50,6 +50,7 @@ def _calibration_data(args: argparse.Namespace) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Export as ``args`` say; print one summary line per file written; exit status 0."""
+    import dataclasses
     import shutil
     import tempfile
 
@@ -73,13 +74,15 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="pih-export-") as tmp:
         fp32, int8 = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         print(export(args.checkpoint, fp32).line().replace(str(fp32), "(fp32 reference)"))
-        print(quantize_policy(fp32, int8, data).line().replace(str(int8), str(args.out)))
+        summary = quantize_policy(fp32, int8, data)
         if episodes:
             check = closed_loop_check(fp32, int8, episodes)
             print(check.line())
             if not check.passed:
                 raise PihError(f"int8 export loses in closed loop: {check.effect.effect:+.1f} points of full insertion "
-                               f"against fp32 over {check.effect.n} paired insertions; keep fp32")
+                               f"against fp32 over {check.effect.n} paired insertions (open loop: p99 "
+                               f"{summary.error.p99_mm:.3f} mm); keep fp32")
         with atomic_path(args.out) as out:
             shutil.copyfile(int8, out)
+        print(dataclasses.replace(summary, out=args.out).line())  # what was written, where
     return 0

@@ -36,7 +36,6 @@ class EvalRecord:
 
     path: Path
     policy: str
-    settings: dict[str, Any]
     episodes: list[dict]
     """Episodes in index order: ``episode``, reset ``seed``, ``outcome``."""
 
@@ -67,24 +66,26 @@ def is_eval_side(arg: str) -> bool:
     return all(part.strip().endswith(".json") for part in arg.split(","))
 
 
+def eval_record(doc: Any, path: Path) -> EvalRecord:
+    """What the comparison reads of ``doc``, an evaluation record (:func:`pih.evaluate.evaluate`'s,
+    or a ``pih eval --json`` file's) found at ``path``; :class:`PihError` when it is not one."""
+    if not isinstance(doc, dict) or doc.get("format") != EVAL_FORMAT or not isinstance(doc.get("episodes"), list):
+        raise PihError(f"{path} is not a `pih eval --json` record (format {EVAL_FORMAT!r} with episodes)")
+    try:
+        episodes = sorted(({"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"])}
+                           for e in doc["episodes"]), key=lambda e: e["episode"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
+    if not episodes:
+        raise PihError(f"{path} holds no episodes")
+    return EvalRecord(Path(path), str(doc.get("policy", "?")), episodes)
+
+
 def load_evaluations(arg: str) -> tuple[EvalRecord, ...]:
     """The records of one side: ``arg`` is one ``pih eval --json`` file or several, comma-separated
     (one per training seed); :class:`PihError` when one is missing or not an evaluation record."""
-    records = []
-    for part in (p.strip() for p in arg.split(",")):
-        path = Path(part)
-        doc = read_json(path, "evaluation record")
-        if not isinstance(doc, dict) or doc.get("format") != EVAL_FORMAT or not isinstance(doc.get("episodes"), list):
-            raise PihError(f"{path} is not a `pih eval --json` record (format {EVAL_FORMAT!r} with episodes)")
-        try:
-            episodes = sorted(({"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"])}
-                               for e in doc["episodes"]), key=lambda e: e["episode"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
-        if not episodes:
-            raise PihError(f"{path} holds no episodes")
-        records.append(EvalRecord(path, str(doc.get("policy", "?")), dict(doc.get("settings") or {}), episodes))
-    return tuple(records)
+    paths = [Path(part.strip()) for part in arg.split(",")]
+    return tuple(eval_record(read_json(path, "evaluation record"), path) for path in paths)
 
 
 def _check_pairs(a: Sequence[EvalRecord], b: Sequence[EvalRecord]) -> None:
