@@ -7,6 +7,8 @@ import numpy as np
 
 import pih  # noqa: F401  (first: picks the GL backend before MuJoCo loads, registers the env)
 import mujoco
+from pih.sim.render import wrist_camera
+from pih.sim.scene import build_model
 
 from common import Figure, best_rate
 
@@ -43,13 +45,39 @@ def _ours(env: gym.Env, episodes: list) -> int:
     return n
 
 
-def _bare(env: gym.Env, episodes: list, camera) -> int:
-    """The same physics with no env around it: set-point += action, mj_step(nstep), render."""
-    unwrapped = env.unwrapped
-    model, data, substeps = unwrapped.model, unwrapped.data, unwrapped.config.substeps
+class _Bare:
+    """The same physics with no env around it, on the scene's plain model (``build_model``, no
+    sensor history, so the history the env's step reads its substeps from counts as the env's
+    overhead), with its own wrist camera when ``image``."""
+
+    def __init__(self, env: gym.Env, image: bool) -> None:
+        self.env = env.unwrapped
+        self.model = build_model(self.env.config.scene)
+        self.data = mujoco.MjData(self.model)
+        self.camera = wrist_camera(self.model, self.env.config.scene.image_size) if image else None
+
+    def start(self, seed: int) -> None:
+        """The env's reset state for ``seed``, copied into the plain model and data."""
+        env, model, data = self.env, self.model, self.data
+        env.reset(seed=seed)
+        model.body_pos[:] = env.model.body_pos
+        model.body_quat[:] = env.model.body_quat
+        mujoco.mj_resetData(model, data)
+        for name in ("qpos", "qvel", "act", "ctrl", "qfrc_applied"):
+            getattr(data, name)[:] = getattr(env.data, name)
+        mujoco.mj_forward(model, data)
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+
+
+def _bare(bare: _Bare, episodes: list) -> int:
+    """Set-point += action, mj_step(nstep), render: the bare physics of the same episodes."""
+    model, data, camera, substeps = bare.model, bare.data, bare.camera, bare.env.config.substeps
     n = 0
     for seed, actions in episodes:
-        env.reset(seed=seed)
+        bare.start(seed)
         for a in actions:
             data.ctrl[:] += a
             mujoco.mj_step(model, data, nstep=substeps)
@@ -74,17 +102,14 @@ def _alternating_best(fns: list) -> list[float]:
 
 
 def run() -> list[Figure]:
-    from pih.sim.render import wrist_camera
-
     figs = []
     for image, label in ((True, "with image"), (False, "without image")):
         env = gym.make("pih/PegInHole-v0", observe_image=image).unwrapped
         episodes = _expert_episodes(env)
         bare_env = gym.make("pih/PegInHole-v0", observe_image=False).unwrapped
-        camera = wrist_camera(bare_env.model, 60) if image else None
-        ours, bare = _alternating_best([lambda: _ours(env, episodes), lambda: _bare(bare_env, episodes, camera)])
-        if camera is not None:
-            camera.close()
+        plain = _Bare(bare_env, image)
+        ours, bare = _alternating_best([lambda: _ours(env, episodes), lambda: _bare(plain, episodes)])
+        plain.close()
         env.close()
         bare_env.close()
         ratio = bare / ours
@@ -101,8 +126,7 @@ def _render_ms(randomized: bool = False) -> Figure:
     """One 60x60 wrist frame; ``randomized``: the domain-randomised scene (checker table,
     distractors) and the camera's image effects (gains, pixel noise) included (target < 2 ms)."""
     from pih.sim.randomize import SceneRandomizer, build_randomizable_model
-    from pih.sim.render import wrist_camera
-    from pih.sim.scene import SceneConfig, build_model
+    from pih.sim.scene import SceneConfig
 
     scene = SceneConfig()
     model = build_randomizable_model(scene) if randomized else build_model(scene)

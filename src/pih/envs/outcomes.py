@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from pih.errors import PihError
 
@@ -86,8 +86,7 @@ class EpisodeProgress:
         if self.ended(thresholds):
             return self
         max_depth = max(self.max_depth, depth)
-        return replace(
-            self,
+        return EpisodeProgress(  # every field named: the constructor, not dataclasses.replace (a hot path)
             touched=self.touched or contact,
             max_depth=max_depth,
             peak_force=max(self.peak_force, force),

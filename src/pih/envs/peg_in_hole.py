@@ -9,7 +9,10 @@ finite numbers raises ``ValueError`` and nothing is integrated.
 Protective stop: the contact force (the sensor's force less the peg's weight) is averaged over
 each window of ``monitor_substeps`` substeps (10 ms by default, the stop's filter); when a
 window's mean exceeds ``outcomes.force_limit`` the physics stops there and the episode ends with
-``force_abort``.
+``force_abort``. Each window runs as one ``mj_step(nstep=...)`` call; the model's sensor history
+gives back every substep's wrench and contact flag (:mod:`pih.sim.windows`), the same numbers a
+per-substep loop reads. A period in which MuJoCo warns raises :class:`SimulationError` (its
+readings are not used: MuJoCo's automatic reset also clears the history).
 
 Observation (dict):
 - ``image`` (60, 60, 3) uint8: RGB from the wrist camera, rendered once per control step.
@@ -69,6 +72,7 @@ from pih.sim.robot import GRAVITY, make_robot
 from pih.sim.scene import MAX_TILT_DEG, NAMES, SceneConfig, build_model, tilt_quat
 from pih.sim.sensors import RANGE as FT_RANGE
 from pih.sim.sensors import FTNoise, ForceTorqueSensor
+from pih.sim.windows import PeriodHistory
 
 PHASES: tuple[str, ...] = ("approach", "align", "insert")
 
@@ -226,8 +230,10 @@ class PegInHoleEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": int(round(1 / cfg.control_period))}
         tiltable = cfg.tilt_max_deg > 0
         build = build_randomizable_model if cfg.domain_randomization else build_model
-        self.model = build(cfg.scene, tiltable=tiltable)
+        self._chunks = self._monitor_chunks(cfg.substeps, cfg.monitor_substeps)
+        self.model = build(cfg.scene, tiltable=tiltable, history=cfg.substeps)
         self.data = mujoco.MjData(self.model)
+        self._history = PeriodHistory(self.model, self.data)
         self.robot = make_robot(self.model, cfg.scene)
         self.ft_sensor = ForceTorqueSensor(self.model, cfg.ft_noise)
         self._ft_chain = None if cfg.ft_realism is None else FTSignalChain(cfg.ft_realism, cfg.scene.timestep)
@@ -240,13 +246,10 @@ class PegInHoleEnv(gym.Env):
         self._peg_weight = np.array([0.0, 0.0, cfg.scene.peg_mass * GRAVITY])
         self._wrist: Camera | None = None
         self._outside: Camera | None = None
-        self._chunks = self._monitor_chunks(cfg.substeps, cfg.monitor_substeps)
         self._wrenches = np.zeros((cfg.substeps, 6))
         """The true wrench of every substep of the current control period (the filters' input)."""
         self._wrench = np.zeros(6)
         """The filtered (period-mean) true wrench behind the last ``ft`` observation."""
-        index = self.ft_sensor.index
-        self._wrench_is_sensordata = isinstance(index, slice) and index == slice(0, 6) and self.model.nsensordata == 6
         self.action_space = spaces.Box(-cfg.max_step, cfg.max_step, shape=(3,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
         self._hole = np.zeros(3)
@@ -395,32 +398,31 @@ class PegInHoleEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         m = self.config.max_step
-        return np.clip(a, -m, m)
+        return np.minimum(np.maximum(a, -m), m)  # np.clip's bits without its Python wrapper (a hot path)
 
     def _integrate(self) -> None:
         """Run one control period of substeps, window by window, folding each window into the
         progress in time order and stopping after the first window that ends the episode (full
         depth reached, or the mean contact force over the stop's limit)."""
-        model, data, step = self.model, self.data, mujoco.mj_step
-        wrenches, index = self._wrenches, self.ft_sensor.index
-        source = data.sensordata if self._wrench_is_sensordata else None
+        model, data, step, history = self.model, self.data, mujoco.mj_step, self._history
+        wrenches = self._wrenches
         thresholds, weight = self.config.outcomes, float(self._peg_weight[2])
         progress, end = self._progress, 0
         touched = progress.touched
+        history.begin()
         for start, end in self._chunks:
-            for i in range(start, end):  # hot loop: one physics substep and one sensor sample
-                step(model, data)
-                wrenches[i] = data.sensordata[index] if source is None else source
-                if not touched and data.ncon:
-                    touched = True
-            fx, fy, fz = wrenches[start:end, :3].sum(axis=0) / (end - start)
+            step(model, data, end - start)  # the window's substeps in C; the history keeps their readings
+            if not touched and history.contact(start, end):
+                touched = True
+            fx, fy, fz = history.force(start, end).sum(axis=0) / (end - start)
             force = math.hypot(fx, fy, fz - weight)
             progress = progress.update(depth=self.depth(), force=force, contact=touched, thresholds=thresholds)
             if progress.ended(thresholds):  # the first terminal event decides; physics stops there
                 break
-        self._wrench = wrenches[:end].mean(axis=0)
+        period = history.wrenches(end, wrenches)
+        self._wrench = period.mean(axis=0)
         if self._ft_chain is not None:
-            self._sensed = self._ft_chain.step(wrenches[:end], end * self.config.scene.timestep)
+            self._sensed = self._ft_chain.step(period, end * self.config.scene.timestep)
         self._progress = progress
 
     def _check_warnings(self) -> None:

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 
 from pih.sim.scene import NAMES, SceneConfig, build_mjcf
+from pih.sim.windows import add_window_history
 
 TABLE_MATERIAL = "table"
 PLATFORM_MATERIAL = "platform"
@@ -68,8 +69,9 @@ RANGES = RandomizationRanges()
 """The ranges the environment uses (one flag turns them on; they are not settings of their own)."""
 
 
-def build_randomizable_model(scene: SceneConfig, *, tiltable: bool = False) -> mujoco.MjModel:
-    """The scene of ``scene`` (``tiltable``: see :func:`pih.sim.scene.build_mjcf`) plus what
+def build_randomizable_model(scene: SceneConfig, *, tiltable: bool = False, history: int = 0) -> mujoco.MjModel:
+    """The scene of ``scene`` (``tiltable``: see :func:`pih.sim.scene.build_mjcf`; ``history``:
+    see :func:`pih.sim.scene.build_model`) plus what
     randomisation changes: a checker texture on the table material and the :data:`DISTRACTORS`
     (parked under the table until drawn). Its physics equals :func:`pih.sim.scene.build_model`'s:
     the added geoms are massless and never collide."""
@@ -84,6 +86,8 @@ def build_randomizable_model(scene: SceneConfig, *, tiltable: bool = False) -> m
     for name, kind in zip(DISTRACTORS, (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER)):
         spec.worldbody.add_geom(name=name, type=kind, size=[0.01, 0.01, 0.01], pos=[0.0, 0.0, PARKED_Z],
                                 rgba=[0.8, 0.2, 0.2, 1.0], contype=0, conaffinity=0, group=2, density=0)
+    if history:
+        add_window_history(spec, history)
     return spec.compile()
 
 

@@ -634,10 +634,17 @@ def _scene_mjcf(cfg: SceneConfig, robot: RobotMjcf) -> str:
 """
 
 
-def build_model(cfg: SceneConfig, *, tiltable: bool = False) -> mujoco.MjModel:
-    """Compile the scene (``tiltable``: see :func:`build_mjcf`). Raises :class:`PihError` when
-    MuJoCo rejects the generated model."""
+def build_model(cfg: SceneConfig, *, tiltable: bool = False, history: int = 0) -> mujoco.MjModel:
+    """Compile the scene (``tiltable``: see :func:`build_mjcf`; ``history`` > 0: the F/T sensors
+    keep that many substeps' readings, see :func:`pih.sim.windows.add_window_history`). Raises
+    :class:`PihError` when MuJoCo rejects the generated model."""
     try:
-        return mujoco.MjModel.from_xml_string(build_mjcf(cfg, tiltable=tiltable))
+        if not history:
+            return mujoco.MjModel.from_xml_string(build_mjcf(cfg, tiltable=tiltable))
+        from pih.sim.windows import add_window_history
+
+        spec = mujoco.MjSpec.from_string(build_mjcf(cfg, tiltable=tiltable))
+        add_window_history(spec, history)
+        return spec.compile()
     except ValueError as exc:  # mujoco reports compile errors as ValueError
         raise PihError(f"scene does not compile: {exc}") from exc

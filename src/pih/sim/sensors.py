@@ -31,6 +31,7 @@ TORQUE_RANGE = 10.0
 """Rated torque range per axis, N*m; readings saturate here."""
 RANGE = np.array([FORCE_RANGE] * 3 + [TORQUE_RANGE] * 3)
 """Saturation limits of ``(fx, fy, fz, tx, ty, tz)``, (6,) N and N*m."""
+_LOW = -RANGE
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,7 @@ class ForceTorqueSensor:
         reading = wrench + self._bias
         if self._noisy:
             reading = reading + rng.normal(0.0, 1.0, 6) * self._std
-        return np.clip(reading, -RANGE, RANGE)
+        return np.minimum(np.maximum(reading, _LOW), RANGE)  # np.clip's bits without its Python wrapper
 
     def read(self, data: mujoco.MjData, rng: np.random.Generator) -> np.ndarray:
         """The reading (6,) of the wrench at the last computed state (see :meth:`measure`)."""
