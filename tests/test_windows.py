@@ -150,7 +150,8 @@ def test_a_period_reads_every_substeps_wrench_and_contact(lead: int) -> None:
                 mujoco.mj_step(twin, reference)
                 wrench.append(reference.sensordata[:6].copy())
                 contact.append(reference.ncon > 0)
-            np.testing.assert_array_equal(history.force(start, stop), np.array(wrench[start:stop])[:, :3])
+            rows = np.array(wrench[start:stop])[:, :3]
+            assert history.mean_force(start, stop) == tuple(rows.sum(axis=0) / (stop - start))  # numpy's bits
             assert history.contact(start, stop) == any(contact[start:stop])
             touched_windows += any(contact[start:stop])
         out = np.zeros((50, 6))
@@ -171,4 +172,4 @@ def test_the_history_model_keeps_the_ft_addresses_and_the_reader_checks_its_mode
         add_window_history(spec, 10)
     history = PeriodHistory(model, mujoco.MjData(model))
     with pytest.raises(ValueError, match="within the period's 10 substeps"):
-        history.force(5, 11)
+        history.mean_force(5, 11)

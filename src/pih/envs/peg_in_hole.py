@@ -253,6 +253,7 @@ class PegInHoleEnv(gym.Env):
         self.action_space = spaces.Box(-cfg.max_step, cfg.max_step, shape=(3,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
         self._hole = np.zeros(3)
+        self._hole_xyz = (0.0, 0.0, 0.0)
         self._progress = EpisodeProgress()
         self._ready = False
 
@@ -299,6 +300,7 @@ class PegInHoleEnv(gym.Env):
         if tilt_rng is not None:
             self._draw_tilt(tilt_rng)
         self._hole = np.array([hole_xy[0], hole_xy[1], s.platform_height])
+        self._hole_xyz = tuple(self._hole.tolist())
         if self._randomizer is not None:
             self._randomizer.draw(self.model, hole_xy, s.platform_half_size, scene_rng)
         self.robot.reset(self.data, tip)
@@ -414,7 +416,7 @@ class PegInHoleEnv(gym.Env):
             step(model, data, end - start)  # the window's substeps in C; the history keeps their readings
             if not touched and history.contact(start, end):
                 touched = True
-            fx, fy, fz = history.force(start, end).sum(axis=0) / (end - start)
+            fx, fy, fz = history.mean_force(start, end)
             force = math.hypot(fx, fy, fz - weight)
             progress = progress.update(depth=self.depth(), force=force, contact=touched, thresholds=thresholds)
             if progress.ended(thresholds):  # the first terminal event decides; physics stops there
@@ -442,11 +444,11 @@ class PegInHoleEnv(gym.Env):
 
     def depth(self) -> float:
         """Tip depth below the rim (m) while the tip is within the hole's radius of its axis, else 0."""
-        tip = self.tip()
-        lateral = math.hypot(tip[0] - self._hole[0], tip[1] - self._hole[1])
-        if lateral > self.config.scene.hole_radius:
+        x, y, z = self.tip().tolist()  # Python floats: the same IEEE arithmetic, without numpy scalars
+        hx, hy, hz = self._hole_xyz
+        if math.hypot(x - hx, y - hy) > self.config.scene.hole_radius:
             return 0.0
-        return max(0.0, float(self._hole[2] - tip[2]))
+        return max(0.0, hz - z)
 
     def contact_force(self) -> float:
         """Magnitude of the external force on the peg now (N): the sensor's force less the weight

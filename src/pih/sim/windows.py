@@ -56,7 +56,7 @@ class PeriodHistory:
 
     ``model`` must have been built with :func:`add_window_history` with ``nsample`` equal to the
     period's substeps. Call :meth:`begin` before the period's first ``mj_step``; then, after the
-    substeps up to ``stop`` have run, :meth:`force` and :meth:`contact` read any window
+    substeps up to ``stop`` have run, :meth:`mean_force` and :meth:`contact` read any window
     ``[start, stop)`` of them (substep indices within the period) and :meth:`wrenches` the whole.
     A period that starts on a ring slot other than the first (after a period cut short by the
     protective stop) is read through index arrays instead of views. The reader keeps views into
@@ -93,14 +93,25 @@ class PeriodHistory:
             return slice(start, stop)
         return (self._base + np.arange(start, stop)) % self.nsample
 
-    def force(self, start: int, stop: int) -> np.ndarray:
-        """The true force ``(fx, fy, fz)`` of substeps ``[start, stop)``, (stop - start, 3) N, sensor
-        frame, oldest first (a view where the ring allows: read it before the next period)."""
-        return self._force[self._rows(start, stop)]
+    def mean_force(self, start: int, stop: int) -> tuple[float, float, float]:
+        """The mean true force ``(fx, fy, fz)`` over substeps ``[start, stop)``, N, sensor frame.
+
+        Summed row by row in time order, then divided by the count: the bits of numpy's
+        ``force.sum(axis=0) / n`` (a reduction over the outer axis accumulates row by row), in
+        Python floats, because the numpy calls cost 2 to 3 times their warm time after a window of
+        physics has evicted them from the caches."""
+        rows = self._force[self._rows(start, stop)].tolist()
+        fx, fy, fz = rows[0]
+        for x, y, z in rows[1:]:
+            fx += x
+            fy += y
+            fz += z
+        n = stop - start
+        return fx / n, fy / n, fz / n
 
     def contact(self, start: int, stop: int) -> bool:
         """Whether any of substeps ``[start, stop)`` had a contact (``data.ncon > 0``)."""
-        return bool(self._contact[self._rows(start, stop)].any())
+        return any(self._contact[self._rows(start, stop)].tolist())
 
     def wrenches(self, stop: int, out: np.ndarray) -> np.ndarray:
         """Write substeps ``[0, stop)``'s true wrenches ``(fx, fy, fz, tx, ty, tz)`` into
