@@ -57,22 +57,29 @@ def _allowed_depth(cfg: SceneConfig, lateral: float) -> float:
 
 @contextmanager
 def _watch_every_substep(env: PegInHoleEnv, worst: list) -> Iterator[None]:
-    """Check finiteness and tunnelling after every mj_step the environment makes."""
+    """Check finiteness and tunnelling after every physics substep the environment makes (its
+    ``mj_step(nstep=n)`` calls run here as n single steps, the same physics, checked after each)."""
     real_step = mujoco.mj_step
     cfg = env.config.scene
+    substeps = [0]
 
     def checked(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1) -> None:
-        real_step(model, data, nstep)
-        assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)), "non-finite state"
-        assert np.all(np.isfinite(data.sensordata)), "non-finite sensor reading"
-        tip, hole = data.qpos[:3], env.hole_position
-        below = hole[2] - tip[2]
-        excess = below - _allowed_depth(cfg, math.hypot(tip[0] - hole[0], tip[1] - hole[1]))
-        worst[0] = max(worst[0], excess)
-        assert excess < TUNNEL_TOLERANCE, f"tunnelled {excess * 1e3:.3f} mm into the platform at {tip}"
+        for _ in range(nstep):
+            real_step(model, data)
+            substeps[0] += 1
+            assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)), "non-finite state"
+            assert np.all(np.isfinite(data.sensordata)), "non-finite sensor reading"
+            tip, hole = data.qpos[:3], env.hole_position
+            below = hole[2] - tip[2]
+            excess = below - _allowed_depth(cfg, math.hypot(tip[0] - hole[0], tip[1] - hole[1]))
+            worst[0] = max(worst[0], excess)
+            assert excess < TUNNEL_TOLERANCE, f"tunnelled {excess * 1e3:.3f} mm into the platform at {tip}"
 
+    start = env.data.time
     with mock.patch.object(peg_in_hole.mujoco, "mj_step", checked):
         yield
+    # every substep the env integrated went through the check, one by one
+    assert substeps[0] == round((env.data.time - start) / env.model.opt.timestep)
 
 
 @STRESS
