@@ -18,8 +18,9 @@ per-substep loop).
 
 History buffer layout (MuJoCo 3.3+), at ``model.sensor_historyadr[i]`` in ``data.history``:
 ``[user, cursor, times (nsample,), values (nsample, dim)]``, a ring whose newest sample is at
-``cursor``; after ``mj_resetData`` the cursor is ``nsample - 1``, so after whole windows of
-``nsample`` steps the ring is in time order, oldest first.
+``cursor``; after ``mj_resetData`` the cursor is ``nsample - 1``. The environment gives the ring
+a whole control period (``nsample`` = its substeps), so each period that is not cut short starts
+on the ring's first slot and its substeps lie in time order, read as views.
 """
 
 from __future__ import annotations
