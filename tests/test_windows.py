@@ -86,6 +86,7 @@ def _episodes(env: PegInHoleEnv, n: int) -> tuple[list[tuple], set[str]]:
         pytest.param(dataclasses.replace(env_config_for("tilt"), observe_image=False), id="tilt"),
         pytest.param(dataclasses.replace(env_config_for("arm6"), observe_image=False), id="arm6"),
         pytest.param(EnvConfig(observe_image=False, monitor_substeps=7), id="uneven-windows"),
+        pytest.param(EnvConfig(observe_image=False, control_period=0.02, monitor_substeps=3), id="20-substep-period"),
     ],
 )
 def test_every_episode_equals_the_per_substep_loop_bit_for_bit(config: EnvConfig) -> None:
