@@ -27,14 +27,14 @@ class PerSubstepEnv(PegInHoleEnv):
 
     def _integrate(self) -> None:
         model, data = self.model, self.data
-        wrenches, index = self._wrenches, self.ft_sensor.index
+        wrenches = self._wrenches
         thresholds, weight = self.config.outcomes, float(self._peg_weight[2])
         progress, end = self._progress, 0
         touched = progress.touched
         for start, end in self._chunks:
             for i in range(start, end):
                 mujoco.mj_step(model, data)
-                wrenches[i] = data.sensordata[index]
+                wrenches[i] = self.ft_sensor.true_wrench(data)
                 if not touched and data.ncon:
                     touched = True
             fx, fy, fz = wrenches[start:end, :3].sum(axis=0) / (end - start)

@@ -61,8 +61,6 @@ class ForceTorqueSensor:
         fa, ta = int(model.sensor_adr[f.id]), int(model.sensor_adr[t.id])
         self._force = slice(fa, fa + 3)
         self._torque = slice(ta, ta + 3)
-        self.index: slice | np.ndarray = slice(fa, fa + 6) if ta == fa + 3 else np.r_[fa:fa + 3, ta:ta + 3]
-        """Where the wrench lies in ``data.sensordata``: ``data.sensordata[index]`` is (6,)."""
         self._noise = noise
         self._bias = np.array([*noise.force_bias, *noise.torque_bias], dtype=float)
         self._std = np.array([noise.force_std] * 3 + [noise.torque_std] * 3)
