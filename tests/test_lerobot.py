@@ -461,3 +461,116 @@ def test_a_folder_that_is_not_a_dataset_is_refused(tmp_path: Path, capsys: pytes
     assert status == 2
     assert err == f"pih import-dataset: error: {tmp_path} is not a LeRobot dataset: it has no meta/info.json"
     assert not (tmp_path / "d.hdf5").exists()
+
+
+# ------------------------------------------------------------------ files that disagree with their metadata
+def _rewrite(path: Path, edit) -> None:
+    """Rewrite the parquet file ``path`` with ``edit`` applied to its rows (dicts)."""
+    rows = pq.read_table(path).to_pylist()
+    edit(rows)
+    pq.write_table(pa.Table.from_pylist(rows), path)
+
+
+def _set(column: str, value, episode: int | None = None):
+    def edit(rows: list[dict]) -> None:
+        for r in rows:
+            if episode is None or r["episode_index"] == episode:
+                r[column] = value(r) if callable(value) else value
+    return edit
+
+
+def _with_phase(root: Path, phase: int) -> None:
+    _rewrite(root / "data/chunk-000/file-000.parquet", _set("phase", phase))
+    _edit_info(root, lambda i: i["features"].update(phase={"dtype": "int64", "shape": [1], "names": None}))
+
+
+def _video_at(root: Path, fps: int) -> None:
+    path = root / VIDEO_PATH.format(video_key=WRIST, chunk_index=0, file_index=0)
+    _encode(path, _decode(path)[1], fps, lossless=True)
+
+
+EPISODES = "meta/episodes/chunk-000/file-000.parquet"
+DISAGREE = {
+    "frame index": (lambda r: _rewrite(r / "data/chunk-000/file-000.parquet",
+                                       _set("frame_index", lambda row: row["frame_index"] + 1, episode=1)),
+                    "episode 1's frames in"),
+    "video fps": (lambda r: _video_at(r, 10), "its timestamps do not match fps 20"),
+    "episode count": (lambda r: _edit_info(r, lambda i: i.update(total_episodes=6)),
+                      "info.json says 6 episodes, the episodes metadata lists 5"),
+    "episode gap": (lambda r: _rewrite(r / EPISODES, _set("episode_index", 5, episode=4)),
+                    "episode_index in the episodes metadata is not 0..4"),
+    "no column": (lambda r: _rewrite(r / EPISODES, lambda rows: [x.pop("dataset_to_index") for x in rows]),
+                  "the episodes metadata has no column dataset_to_index"),
+    "repeated demo": (lambda r: _rewrite(r / EPISODES, _set("pih/demo", "demo_0")),
+                      "bad or repeated pih/demo 'demo_0'"),
+    "split": (lambda r: _rewrite(r / EPISODES, _set("split", "holdout")), "has split 'holdout'"),
+    "outcome": (lambda r: _rewrite(r / EPISODES, _set("outcome", "crashed")), "has outcome 'crashed'"),
+    "phase": (lambda r: _with_phase(r, 3), "has a phase outside 0..2"),
+    "row width": (lambda r: _rewrite(r / "data/chunk-000/file-000.parquet",
+                                     _set("observation.state", [0.0] * 4)),
+                  "column observation.state has rows of [4] values, info.json says 3"),
+    "frame size": (lambda r: _edit_info(r, lambda i: i["features"][WRIST].update(shape=[16, 16, 3])),
+                   "video frames are (32, 32, 3), info.json says [16, 16, 3]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DISAGREE))
+def test_a_dataset_whose_files_disagree_is_one_line_and_exit_status_2(case: str, foreign: tuple[Path, dict],
+                                                                      tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    """What the reader promises to check beyond info.json (indices, timestamps, the episodes
+    metadata, values): each disagreement is one error line, and no file is written. Without the
+    check, most of these imported wrong frames or values silently."""
+    edit, message = DISAGREE[case]
+    root = tmp_path / "ds"
+    shutil.copytree(foreign[0], root)
+    edit(root)
+    out = tmp_path / "out" / "demos.hdf5"
+    capsys.readouterr()
+    status = main(["import-dataset", "--format", "lerobot", "--data", str(root), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and err.startswith("pih import-dataset: error: ") and message in err, err
+    assert not out.exists() and (not out.parent.exists() or not any(out.parent.iterdir()))
+
+
+# ------------------------------------------------------------------ per-episode statistics and column types
+def test_each_episode_row_holds_that_episodes_own_statistics(exported: Path, source: dict) -> None:
+    """The episodes parquet's ``stats/<feature>/<stat>`` are each episode's alone (LeRobot
+    aggregates them), for the vectors and the wrist image alike; the dataset's image maximum is
+    the largest pixel of each channel."""
+    rows = _episodes(exported)
+    for row in rows:
+        episode = source["episodes"][row["pih/demo"]]
+        for key, values in (("observation.force", episode.ft), ("action", episode.actions),
+                            ("next.reward", episode.rewards)):
+            x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+            for stat, expected in (("min", x.min(0)), ("max", x.max(0)), ("mean", x.mean(0)), ("std", x.std(0)),
+                                   ("q50", np.quantile(x, 0.5, axis=0))):
+                np.testing.assert_allclose(row[f"stats/{key}/{stat}"], expected, rtol=1e-12, atol=1e-15,
+                                           err_msg=f"{row['pih/demo']} {key} {stat}")
+        pixels = episode.image.reshape(-1, 3).astype(np.float64) / 255
+        for stat, expected in (("min", pixels.min(0)), ("max", pixels.max(0)), ("mean", pixels.mean(0)),
+                               ("q10", np.quantile(pixels, 0.1, axis=0))):
+            np.testing.assert_allclose(np.ravel(row[f"stats/{WRIST}/{stat}"]), expected, rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{row['pih/demo']} image {stat}")
+        assert row[f"stats/{WRIST}/count"] == [episode.num_samples]
+    stats = json.loads((exported / "meta/stats.json").read_text())
+    images = np.concatenate([e.image for e in source["episodes"].values()]).reshape(-1, 3)
+    np.testing.assert_array_equal(np.ravel(stats[WRIST]["max"]), images.max(0) / 255)
+
+
+def test_data_columns_are_of_the_types_info_json_declares(exported: Path) -> None:
+    """LeRobot builds its Arrow schema from info.json's features: every data column must be of the
+    declared dtype, a vector a fixed-size list of its shape; info.json says LeRobot's file limits."""
+    info, schema = _info(exported), pq.read_schema(exported / DATA_PATH.format(chunk_index=0, file_index=0))
+    arrow = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}
+    columns = [k for k, f in info["features"].items() if f["dtype"] != "video"]
+    assert schema.names == columns
+    for key in columns:
+        feature, kind = info["features"][key], schema.field(key).type
+        if feature["names"] is None:
+            assert feature["shape"] == [1] and kind == arrow[feature["dtype"]], key
+        else:
+            assert kind == pa.list_(arrow[feature["dtype"]], feature["shape"][0]), key
+    assert (info["data_files_size_in_mb"], info["video_files_size_in_mb"]) == (100, 200)

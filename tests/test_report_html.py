@@ -334,3 +334,192 @@ def test_a_page_that_fails_leaves_the_study_its_results(monkeypatch, capsys, tmp
     timing = pipeline._write_page(tmp_path, resolve("smoke"), [], [], [], report.Evals(), {})
     assert timing == {"error": "RuntimeError: boom"}
     assert "report.html not written (RuntimeError: boom)" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the page holds results.json's numbers
+class _Tables(HTMLParser):
+    """Every ``<table id=...>``'s body rows (cell texts), the answers' interval marks, the figures."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: dict[str, list[list[str]]] = {}
+        self.marks: list[dict[str, dict[str, str]]] = []
+        self.figures: list[tuple[str, str]] = []
+        self._table: str | None = None
+        self._cell: list[str] | None = None
+        self._figure: str | None = None
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        a = dict(attrs)
+        if tag == "table":
+            self._table = a.get("id")
+            self.tables[self._table] = []
+        elif tag == "tr" and self._table is not None:
+            self.tables[self._table].append([])
+        elif tag == "td" and self._table is not None:
+            self._cell = []
+        elif tag == "svg" and "ci" in a.get("class", "").split():
+            self.marks.append({})
+        elif tag in ("circle", "line") and self._table == "answers" and self.marks:
+            self.marks[-1][a.get("class", "")] = a
+        elif tag == "figure" and a.get("id", "").startswith("fig-"):
+            self._figure = a["id"].removeprefix("fig-")
+        elif tag == "img" and self._figure is not None:
+            self.figures.append((self._figure, a["src"]))
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "table":
+            self._table = None
+            for name in self.tables:
+                self.tables[name] = [r for r in self.tables[name] if r]  # the header row has no <td>
+        elif tag == "td" and self._cell is not None:
+            self.tables[self._table][-1].append("".join(self._cell).strip())
+            self._cell = None
+        elif tag == "figure":
+            self._figure = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def _parse(text: str) -> _Tables:
+    parser = _Tables()
+    parser.feed(text)
+    return parser
+
+
+def _constructed_record(counts: dict[str, int], rng: np.random.Generator) -> dict:
+    """Episodes with these outcome counts in a shuffled episode order; stops are the protective stop
+    (``force_abort``), the first one inside the hole (the paper's partial), the rest on the surface."""
+    grade = {"full": "full", "partial": "partial", "touch": "touch", "no_contact": "no_contact"}
+    episodes, stops = [], 0
+    for outcome, n in counts.items():
+        for _ in range(n):
+            g = grade.get(outcome) or ("partial" if stops == 0 else "touch")
+            stops += outcome == "force_abort"
+            episodes.append({"outcome": outcome, "paper_outcome": g, "protective_stop": outcome == "force_abort"})
+    order = rng.permutation(len(episodes))
+    return {"episodes": [dict(episodes[j], episode=i) for i, j in enumerate(order)], "summary": {}}
+
+
+def test_the_pages_tables_and_figures_hold_the_results_json_numbers(tmp_path: Path) -> None:
+    """Every cell of Table 2, of the paired answers and of the pooled rates on report.html is what
+    results.json keeps for it (``rows``, ``answers``, ``comparisons``: the to_dict of the same
+    values), and each figure is its own PNG, in page order. A swapped column, a sign or a figure
+    shown twice fails it; so does a table that forgets a row's randomised-hole result."""
+    import math
+
+    import matplotlib.image as mpimg
+
+    from pih.study.paper_table import TABLE2, paper_row
+    from pih.study.questions import answers
+    from pih.study.stats import wilson_interval
+
+    rng = np.random.default_rng(5)
+    evals, truth = report.Evals(), {}
+    for paper in TABLE2:
+        full = int(rng.integers(0, 21))
+        rest = rng.multinomial(20 - full, [0.2, 0.3, 0.4, 0.1])
+        counts = dict(zip(("full", "partial", "touch", "force_abort", "no_contact"), [full, *map(int, rest)]))
+        protocol = "random" if paper.goal_independent else "fixed"
+        evals.add(paper.network_id, protocol, _constructed_record(counts, rng), seed=0)
+        truth[paper.network_id] = counts
+        if not paper.goal_independent:
+            evals.add(paper.network_id, "random", _constructed_record({"full": 2, "touch": 18}, rng), seed=0)
+    rows = report.build_rows(evals)
+    comps = report.comparisons(rows)
+    answered = answers(evals.outcomes, resamples=200)
+    figures = {}
+    for name, colour in (("trajectories", 0.2), ("success_by_controller", 0.8), ("an_extra", 0.5)):
+        figures[name] = tmp_path / f"{name}.png"
+        mpimg.imsave(figures[name], np.full((4, 6, 3), colour))
+    report_html.write_page(tmp_path / "report.html", report_html.Page("t", rows, comps, answered, figures))
+    page = _parse((tmp_path / "report.html").read_text())
+    assert answered and comps and len(page.tables["table2"]) == len(rows) == 21
+
+    # one row by hand: 1.1's counts against the paper's 30 / 0 / 70
+    counts, cells = truth["1.1"], page.tables["table2"][0]
+    full = 5 * counts["full"]
+    assert cells[0] == "1.1" and cells[5] == f"{full:.0f}" and cells[8] == "30" and cells[9] == f"{full - 30:+.0f}"
+    stops_on_the_surface = max(0, counts["force_abort"] - 1)  # the first stop is inside the hole
+    assert cells[12] == f"{5 * (counts['touch'] + counts['no_contact'] + stops_on_the_surface):.0f}"
+    # every row against its results.json record
+    for cells, row in zip(page.tables["table2"], rows):
+        d = row.to_dict()
+        ours, paper, grades = d["ours"], d["paper"], d["ours"]["paper_grades"]["percent"]
+        lo, hi = wilson_interval(ours["counts"]["full"], ours["n"])
+        assert cells[0] == d["network_id"] and cells[3] == d["protocol"] and cells[4] == str(ours["n"])
+        assert cells[5] == f"{ours['percent']['full']:.0f}" and cells[6] == f"[{100 * lo:.0f}, {100 * hi:.0f}]"
+        assert cells[8:10] == [str(paper["full"]), f"{ours['percent']['full'] - paper['full']:+.0f}"], d["network_id"]
+        assert cells[10:14] == [f"{grades['partial']:.0f}", str(paper["partial"]),
+                                f"{grades['touch'] + grades['no_contact']:.0f}", str(paper["touch"])], d["network_id"]
+        assert cells[14] == f"{ours['protective_stop']['percent']:.0f}"
+        assert cells[15] == " / ".join(f"{ours['percent'][o]:.0f}" for o in ("partial", "touch", "force_abort",
+                                                                               "no_contact"))
+        rnd = d["random_hole"]
+        if rnd is None:
+            assert cells[17] == "= protocol"
+        else:
+            rlo, rhi = rnd["full_ci95"]
+            assert cells[17] == f"{rnd['percent']['full']:.0f} [{rlo:.0f}, {rhi:.0f}]" == "10 [3, 30]"
+
+    # the paired answers, and where each interval mark puts its dot and bar (0 in the middle)
+    widest = max(max(abs(a.effect.low), abs(a.effect.high)) for a in answered)
+    span = min(100, max(10, 10 * math.ceil(widest / 10)))  # the widest bound, rounded up to 10 points
+    assert len(page.tables["answers"]) == len(page.marks) == len(answered)
+    for cells, mark, a in zip(page.tables["answers"], page.marks, answered):
+        d = a.to_dict()
+        low, high = d["ci95"]
+        assert cells[:4] == [d["question"], d["scope"], d["label"], d["claim"]]
+        assert cells[4:9] == [str(d["n"]), f"{d['a_full']:.0f}", f"{d['b_full']:.0f}", f"{d['effect']:+.1f}",
+                              f"[{low:+.1f}, {high:+.1f}]"], d["label"]
+        assert cells[10:] == [f"{d['a_only']} / {d['b_only']}", f"{d['p_exact']:.2g}", d["verdict"]]
+        x = lambda v: 80 + v / span * 76  # noqa: E731  (160 px wide, 4 px margins)
+        assert float(mark["dot"]["cx"]) == pytest.approx(x(d["effect"]), abs=0.06)
+        assert (float(mark["bar"]["x1"]), float(mark["bar"]["x2"])) == (pytest.approx(x(low), abs=0.06),
+                                                                       pytest.approx(x(high), abs=0.06))
+    assert any(a.effect.effect > 0 for a in answered) and any(a.effect.effect < 0 for a in answered)
+
+    # the pooled rates beside the paper's mean of rows
+    assert len(page.tables["pooled"]) == len(comps)
+    for cells, c in zip(page.tables["pooled"], comps):
+        ours = c.ours.to_dict()
+        expected_n = sum(20 for _ in c.ids)
+        assert cells[:4] == [c.question, c.group, ", ".join(c.ids), str(expected_n)] and ours["n"] == expected_n
+        assert cells[4] == f"{ours['percent']['full']:.0f}"
+        mean = None if c.paper_full is None else sum(paper_row(i).full for i in c.ids) / len(c.ids)
+        assert cells[6] == ("" if mean is None else f"{mean:.0f}"), c.group
+
+    # the figures: known ones in FIGURES order, then the others; each its own file's bytes
+    assert [name for name, _ in page.figures] == ["success_by_controller", "trajectories", "an_extra"]
+    for name, src in page.figures:
+        assert src == report_html.data_uri(figures[name].read_bytes(), "image/png"), name
+
+
+def test_the_studys_figures_are_on_its_page(study) -> None:
+    """write_study_page puts every PNG of the study's ``figures/`` on the page, byte for byte."""
+    page = _parse(study["page"].read_text())
+    pngs = sorted((study["root"] / "figures").glob("*.png"))
+    assert [p.stem for p in pngs] == ["success_by_controller"]
+    assert page.figures == [(p.stem, report_html.data_uri(p.read_bytes(), "image/png")) for p in pngs]
+
+
+def _clip(rows: list[int], steps: int) -> playback.Clip:
+    frames = np.zeros((len(rows), 4, 4, 3), dtype=np.uint8)
+    jpeg = playback.strip_jpeg(frames)
+    return playback.Clip("1.1", "success", 0, 0, "full", "full", steps, tuple(rows), jpeg, 4, jpeg, (4, 4))
+
+
+def test_a_player_shows_the_trace_rows_and_never_a_frame_shorter_than_its_minimum() -> None:
+    """A short episode (every step a frame, 50 ms a step) plays at 100 ms a frame (half speed), a
+    long one subsampled to 40 frames at the real time of the rows between them; the cursor's
+    steps are the trace rows the frames show."""
+    short = _clip(list(range(6)), 5)
+    rows = playback.frame_rows(151, 40)
+    long = _clip(rows, 150)
+    for clip, dt in ((short, report_html.MIN_FRAME_MS), (long, round(1000 * 0.05 * 150 / 39))):
+        html = report_html.player(clip)
+        assert f'data-dt="{dt}"' in html and f'data-n="{len(clip.rows)}"' in html
+        assert f'data-steps="{" ".join(map(str, clip.rows))}"' in html
+    assert report_html.MIN_FRAME_MS == 100 and "0.5x real time" in report_html.player(short)

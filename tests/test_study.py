@@ -252,3 +252,53 @@ def test_unknown_executor_is_a_one_line_error() -> None:
         executors.make_executor("slurm", 1)
     with pytest.raises(PihError, match="--ray-address needs --executor ray"):
         executors.make_executor("local", 1, "ray://x:1")
+
+
+class OneAtATimeBackend(InlineBackend):
+    """Finishes only the oldest running task per wait, so others are still running when the
+    scheduler looks again; records every set of tasks running together."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.together: list[set[str]] = []
+
+    def submit(self, run: tasks.TaskRun) -> int:
+        handle = super().submit(run)
+        self.together.append({r.task.name for _, r in self.queue})
+        return handle
+
+    def wait_any(self, handles):
+        handle, run = self.queue.pop(0)
+        return [(handle, tasks.execute(run), None)]
+
+
+def test_an_exclusive_task_never_runs_beside_another_and_width_is_kept(tmp_path: Path, counting_kind) -> None:
+    """x and y run together (2 workers); z (exclusive, after x) waits until y is done too, and
+    nothing starts beside it; with one worker no two tasks ever run together."""
+    g = tasks.Graph()
+    g.add(tasks.Task("x", "count", {"v": 1}, output="out/x.txt"))
+    g.add(tasks.Task("y", "count", {"v": 2}, output="out/y.txt"))
+    g.add(tasks.Task("z", "count", {"v": 3}, ("x",), output="out/z.txt", exclusive=True))
+    g.add(tasks.Task("w", "count", {"v": 4}, ("x",), output="out/w.txt"))
+    backend = OneAtATimeBackend()
+    executors.run_plan(tmp_path, tasks.plan(tmp_path, g), backend, workers=2)
+    assert {"x", "y"} in backend.together
+    assert all(group == {"z"} for group in backend.together if "z" in group), backend.together
+    assert max(len(group) for group in backend.together) == 2
+    one = OneAtATimeBackend()
+    executors.run_plan(tmp_path / "one", tasks.plan(tmp_path / "one", g), one, workers=1)
+    assert [len(group) for group in one.together] == [1, 1, 1, 1]
+
+
+def test_a_task_is_schedulable_only_where_one_live_node_has_it_whole() -> None:
+    """Ray keeps a task no node can take pending forever: the check reads live nodes only, needs
+    the whole request on one node (two 1-CPU nodes do not make a 2-CPU task schedulable), and an
+    exact fit is a fit."""
+    nodes = [{"Alive": True, "Resources": {"CPU": 1.0}}, {"Alive": True, "Resources": {"CPU": 1.0}},
+             {"Alive": False, "Resources": {"CPU": 8.0}}]
+    executors.check_schedulable("train/x", {"CPU": 1}, nodes)  # an exact fit
+    with pytest.raises(PihError, match=r"task features needs CPU=2 on one node, but no live node of the Ray "
+                                       r"cluster has it \(largest: 1 CPU, 2 live node\(s\)\)"):
+        executors.check_schedulable("features", {"CPU": 2}, nodes)
+    with pytest.raises(PihError, match=r"needs CPU=1 .*\(largest: 0 CPU, 0 live node\(s\)\)"):
+        executors.check_schedulable("collect", {"CPU": 1}, nodes[2:])

@@ -306,8 +306,9 @@ def _column(source: LeRobotSource, frames: pa.Table, key: str, width: int,
             or pa.types.is_large_list(column.type):
         lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
         if not np.all(lengths == width):
-            raise PihError(f"LeRobot dataset {source.root}: column {key} has rows of {sorted(set(lengths))} "
-                           f"values, info.json says {width}")
+            found = sorted(set(lengths.tolist()))
+            raise PihError(f"LeRobot dataset {source.root}: column {key} has rows of {found} values, "
+                           f"info.json says {width}")
         values = column.flatten().to_numpy(zero_copy_only=False)
     else:
         values = column.to_numpy(zero_copy_only=False)
