@@ -523,3 +523,36 @@ def test_a_player_shows_the_trace_rows_and_never_a_frame_shorter_than_its_minimu
         assert f'data-dt="{dt}"' in html and f'data-n="{len(clip.rows)}"' in html
         assert f'data-steps="{" ".join(map(str, clip.rows))}"' in html
     assert report_html.MIN_FRAME_MS == 100 and "0.5x real time" in report_html.player(short)
+
+
+class _RecordingReplayer:
+    """Stands in for :class:`playback.Replayer`: records what :func:`playback.replay` asks it to draw."""
+
+    wrist_size, outside_size, step_seconds = (4, 4), (4, 4), 0.05
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def render(self, hole_xy, tips, seed=None):
+        self.calls.append((tuple(hole_xy), np.array(tips), seed))
+        return np.zeros((len(tips), 4, 4, 3), np.uint8), np.zeros((len(tips), 4, 4, 3), np.uint8)
+
+
+def test_replay_draws_the_traced_tip_of_the_episode_with_its_reset_seed() -> None:
+    """A clip draws the peg where the trace says its tip was (mm in the trace, m to the scene; not the
+    servo's setpoint), over the episode's hole, with the episode's reset seed so that its tilt and
+    look are redrawn (dropping the seed or reading ``setpoint`` passed every other test)."""
+    n = 97
+    tip = np.column_stack([np.linspace(1.0, 2.0, n), np.linspace(-3.0, 3.0, n), np.linspace(20.0, 5.0, n)])
+    trace = {"tip": tip.tolist(), "setpoint": (tip + 0.5).tolist(), "contact": [0] * n, "ft": [[0.0] * 6] * n,
+             "depth": [0.0] * n, "lateral_error": [0.1] * n, "contact_force": [0.0] * n}
+    episode = {"episode": 3, "seed": 12345, "outcome": "no_contact", "steps": n - 1,
+               "hole_position": [0.01, -0.02, 0.0], "trace": trace}
+    replayer = _RecordingReplayer()
+    clip = playback.replay(replayer, "1.1", "failure", (2, 0, episode))
+    [(hole, tips, seed)] = replayer.calls
+    rows = playback.frame_rows(n, playback.MAX_FRAMES)
+    assert hole == (0.01, -0.02) and seed == 12345
+    np.testing.assert_array_equal(tips, tip[rows] / 1000.0)
+    assert clip.rows == tuple(rows) and (clip.seed, clip.episode, clip.steps) == (2, 3, n - 1)
+    assert clip.mode == "stalled" and set(clip.trace) == set(playback.TRACE_KEYS)
