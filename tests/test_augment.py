@@ -78,6 +78,30 @@ def test_random_shift_is_seeded_and_differs_across_draws() -> None:
     np.testing.assert_array_equal(augment.random_shift(images, 0, rng), images)
 
 
+def test_every_shift_from_minus_pad_to_pad_is_drawn_rows_then_columns() -> None:
+    """An image whose pixel holds its own (row, column) shows each crop's shift at its centre:
+    row shift = offsets[:, 0] - pad, column shift = offsets[:, 1] - pad (the docstring's formula),
+    and over 900 draws every shift in -pad .. pad occurs on both axes, each about equally often
+    (catches swapped axes and a range short of 2 * pad + 1 offsets)."""
+    pad, n = 4, 900
+    grid = np.stack([*np.meshgrid(np.arange(60), np.arange(60), indexing="ij"), np.zeros((60, 60), int)], -1)
+    images = np.repeat(grid.astype(np.uint8)[None], n, axis=0)
+    shifted = augment.random_shift(images, pad, np.random.default_rng(7))
+    offsets = augment.shift_offsets(n, pad, np.random.default_rng(7))
+    shift = shifted[:, 30, 30, :2].astype(int) - 30
+    np.testing.assert_array_equal(shift, offsets - pad)
+    for axis in (0, 1):
+        counts = np.bincount(shift[:, axis] + pad, minlength=2 * pad + 1)
+        assert len(counts) == 2 * pad + 1 and counts.min() > 0.6 * n / (2 * pad + 1), counts
+
+
+def test_each_demo_and_copy_has_its_own_stream() -> None:
+    fingerprint = "ab" * 32
+    draw = lambda copy, demo: augment.shift_offsets(50, 4, augment.copy_rng(fingerprint, copy, 4, demo))  # noqa: E731
+    np.testing.assert_array_equal(draw(0, 3), draw(0, 3))
+    assert not np.array_equal(draw(0, 3), draw(0, 4)) and not np.array_equal(draw(0, 3), draw(1, 3))
+
+
 def test_the_torch_path_is_the_same_shift() -> None:
     images = _images()
     generator = torch.Generator().manual_seed(5)

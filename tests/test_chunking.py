@@ -105,6 +105,15 @@ def test_temporal_ensembling_weighs_every_valid_prediction_as_act() -> None:
     np.testing.assert_allclose(got[1, 0], 100 + (22 + 0.5 * 31 + 0.25 * 40) / 1.75, rtol=1e-6)  # chunks of t = 2, 3, 4
 
 
+def test_the_default_execution_is_ensembling_spread_as_acts_over_ten_steps() -> None:
+    """README: ``--chunk-exec ensemble`` by default, decay 0.1 per step, so the oldest of 10
+    predictions weighs exp(0.9) = 2.46 times the newest (ACT's 0.01 over 100 steps)."""
+    spec = ChunkSpec(10)
+    assert spec.execution == "ensemble"
+    w = ensemble_weights(10, spec.decay)
+    assert w[0] / w[-1] == pytest.approx(math.exp(0.9)) and np.all(np.diff(w) < 0)
+
+
 def test_a_chunk_of_one_is_executed_as_predicted() -> None:
     executor = make_executor(ChunkSpec(1))
     executor.reset(0)

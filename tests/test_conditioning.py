@@ -60,6 +60,23 @@ def test_an_unseen_force_saturates_at_the_most_extreme_training_reading(train_sp
     assert not torch.allclose(outputs[-50.0][0], outputs[lowest][0]), "without it the network extrapolates"
 
 
+def test_every_input_saturates_at_its_own_training_range_on_both_sides(train_split) -> None:
+    """Per dimension (README): each F/T and tip value far beyond its own train-split min or max
+    reads as that dimension's extreme, not as another dimension's bound."""
+    (_, clipped), stats = _nets(train_split, "resnet+ee+ft")
+    feat, base = stats["image"][:1], {"ft": stats["ft"][:1], "ee": stats["ee"][:1]}
+    for key, far in (("ft", 1000.0), ("ee", 10.0)):
+        for d in range(base[key].shape[1]):
+            for extreme, beyond in ((stats[key][:, d].min(), -far), (stats[key][:, d].max(), far)):
+                outputs = []
+                for value in (float(extreme), beyond):
+                    x = {k: v.clone() for k, v in base.items()}
+                    x[key][0, d] = value
+                    with torch.no_grad():
+                        outputs.append(clipped(feat, x["ft"], x["ee"]))
+                assert torch.equal(outputs[0], outputs[1]), (key, d, beyond)
+
+
 def test_the_option_round_trips_through_the_checkpoint_and_the_onnx_export(real_demos: Path, tmp_path: Path) -> None:
     import onnxruntime as ort
 

@@ -98,6 +98,51 @@ def test_normalisation_is_inside_raw_metres_in_and_out() -> None:
     assert "norms.ee.mean" in net.state_dict() and "norms.action.std" in net.state_dict()
 
 
+def test_the_head_input_is_laid_out_as_the_table_says(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The head reads f^I, then the raw keys in the table's order (``resnet+ee+ft``: f^I ++ ee ++ ft),
+    then the feature MLP's output (2 layers, ReLU after each: ``resnet+ee+ft-feat``), each
+    normalised. A checkpoint's first-layer columns mean these inputs, so an order change (or a
+    dropped ReLU) would silently misread every saved run."""
+    from pih.policies import controllers
+
+    seen: list[torch.Tensor] = []
+    real = controllers.concat_linear
+    monkeypatch.setattr(controllers, "concat_linear",
+                        lambda parts, linear: seen.append(torch.cat(parts, -1)) or real(parts, linear))
+    g = torch.Generator().manual_seed(2)
+    stats = {"image": torch.randn(50, 512, generator=g).relu(), "ft": torch.randn(50, 6, generator=g),
+             "ee": 0.4 + 0.01 * torch.randn(50, 3, generator=g), "action": 1e-3 * torch.randn(50, 3, generator=g)}
+    for name in ("resnet+ee+ft", "resnet+ee+ft-feat"):
+        net = build_net(get_controller(name), seed=0)
+        net.fit_normalizers(stats)
+        with torch.no_grad():
+            z = {k: (stats[k][:4] - net.norms[k].mean) / net.norms[k].std for k in ("image", "ft", "ee")}
+            seen.clear()
+            net(stats["image"][:4], stats["ft"][:4], stats["ee"][:4])
+            if name == "resnet+ee+ft":
+                want = torch.cat([z["image"], z["ee"], z["ft"]], -1)
+            else:
+                first, second = (m for m in net.feature_mlp if isinstance(m, torch.nn.Linear))
+                low = torch.cat([z["ee"], z["ft"]], -1)
+                want = torch.cat([z["image"], second(first(low).relu()).relu()], -1)
+        assert len(seen) == 1
+        torch.testing.assert_close(seen[0], want)
+
+
+def test_a_constant_input_is_normalised_by_the_floor_not_divided_by_zero() -> None:
+    """A dead image feature (always 0 after the encoder's ReLU) or a constant reading gets the std
+    floor: finite inputs and actions, not NaN."""
+    net = build_net(get_controller("resnet+ft"), seed=0)
+    g = torch.Generator().manual_seed(3)
+    image, ft = torch.randn(40, 512, generator=g).relu(), torch.randn(40, 6, generator=g)
+    image[:, 7], ft[:, 5] = 0.0, 0.25
+    net.fit_normalizers({"image": image, "ft": ft, "action": 1e-3 * torch.randn(40, 3, generator=g)})
+    assert float(net.norms["image"].std[7]) == pytest.approx(1e-3)
+    assert float(net.norms["ft"].std[5]) == pytest.approx(1e-3)
+    with torch.no_grad():
+        assert torch.isfinite(net(image, ft, None)).all()
+
+
 def test_same_seed_same_initial_weights_and_global_rng_untouched() -> None:
     torch.manual_seed(123)
     before = torch.random.get_rng_state()

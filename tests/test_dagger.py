@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pih.dagger import DAGGER_FILE, DaggerConfig, read_rollouts, rollouts, run_dagger
+from pih.dagger import DAGGER_FILE, DaggerConfig, read_rollouts, rollout_seed, rollouts, run_dagger
 from pih.data.demos import open_demos
 from pih.data.schema import SPLITS
 from pih.force_expert import ExpertInput, ForceAwareConfig, label
@@ -81,6 +81,35 @@ def test_a_finished_round_is_kept_when_run_again(dagger_run: DaggerConfig) -> No
     for b, a in zip(before["rounds"], after["rounds"]):
         assert {k: v for k, v in a.items() if k != "rollout_seconds"} == \
                {k: v for k, v in b.items() if k != "rollout_seconds"}
+
+
+def test_a_second_round_aggregates_every_rollout_so_far_from_the_previous_controller(
+        dagger_run: DaggerConfig, real_demos: Path, tmp_path: Path) -> None:
+    """Two rounds of one short rollout each on the finished round 0: round 2 rolls out round 1's
+    controller with beta halved (0.5, 0.25), and its aggregate keeps round 1's rollout beside its
+    own, both in the train mask (catches an aggregate of the last round only, a stale policy, or
+    a beta schedule off by one round)."""
+    cfg = dataclasses.replace(dagger_run, out=tmp_path / "two", rounds=2, episodes=1, batch=1, max_steps=4,
+                              round0=dagger_run.out / "round_0")
+    record = run_dagger(cfg, workers=1, progress=False, train_fn=lambda c, progress: train(c, progress=False))
+    assert [r["beta"] for r in record["rounds"]] == [1.0, 0.5, 0.25]
+    first = read_rollouts(cfg.out / "data_1.hdf5", real_demos)
+    both = read_rollouts(cfg.out / "data_2.hdf5", real_demos)
+    assert len(first) == 1 and len(both) == 2
+    for key in ("ee", "actions", "executed_actions"):
+        np.testing.assert_array_equal(getattr(both[0], key), getattr(first[0], key))
+    for r, ep in zip((1, 2), both):  # the mixture: the expert's action where the round's draw is under beta_r
+        env_seed, mix_seed = rollout_seed(cfg.seed, r, 0).generate_state(2, dtype=np.uint32)
+        expert_steps = np.random.default_rng(int(mix_seed)).random(ep.num_samples) < cfg.beta_of(r)
+        assert ep.seed == int(env_seed)
+        np.testing.assert_array_equal(np.all(ep.executed_actions == ep.actions, axis=1), expert_steps)
+    assert both[0].seed != both[1].seed, "each round draws its own starts"
+    with open_demos(real_demos) as demos, open_demos(cfg.out / "data_2.hdf5") as agg:
+        added = [n for n in agg.demos if n not in set(demos.demos)]
+        assert agg.split("train") == demos.split("train") + added and len(added) == 2
+        info = json.loads(agg.attrs["dagger"])
+    assert info["round"] == 2 and info["policy"] == str(cfg.out / "round_1")
+    assert record["rounds"][2]["rollout_samples"] == sum(ep.num_samples for ep in both)
 
 
 def test_beta_one_rolls_out_the_expert_itself(dagger_run: DaggerConfig) -> None:

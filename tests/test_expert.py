@@ -89,3 +89,24 @@ def test_expert_is_deterministic_and_succeeds_at_the_fixed_hole() -> None:
         env.close()
     assert [r[0] for r in runs] == ["full"] * 4
     np.testing.assert_array_equal([s["action"] for s in runs[0][1]], [s["action"] for s in runs[3][1]])
+
+
+def test_contact_is_the_tared_press_force_or_the_rim_height() -> None:
+    """Approach ends at contact: the tared press force over ``contact_force`` (1 N) even 3 mm above
+    the rim, or the tip within 0.2 mm of the rim height with no force at all. Constructed states,
+    the sensor reading 2 N at rest (a bias the tare removes). Catches dropping either clause of
+    the contact test, or the tare."""
+    hole = np.array([0.4, 0.0, 0.05])
+    rest_fz = 2.0
+
+    def phase(ee_mm: tuple[float, float, float], press: float) -> str:
+        expert = ScriptedExpert(ExpertConfig(), max_step=0.002)
+        expert.reset({"ee": hole + [0.003, 0.0, 0.02], "ft": np.r_[0.0, 0.0, rest_fz, 0.0, 0.0, 0.0]}, hole)
+        ft = np.r_[0.0, 0.0, rest_fz - press, 0.0, 0.0, 0.0]
+        return expert.act({"ee": hole + np.asarray(ee_mm) / 1000, "ft": ft})[1]
+
+    assert phase((3, 0, 3), press=1.5) == "align"  # touching something above the rim: the force says so
+    assert phase((3, 0, 3), press=0.5) == "approach"  # under the 1 N threshold
+    assert phase((3, 0, 3), press=0.0) == "approach"  # the 2 N bias alone is no contact
+    assert phase((3, 0, 0.1), press=0.0) == "align"  # at the rim height: contact without a force reading
+    assert phase((3, 0, 0.3), press=0.0) == "approach"

@@ -92,6 +92,54 @@ def test_it_acts_as_the_scripted_expert_where_no_reflex_fires() -> None:
         env.close()
 
 
+def test_the_phase_thresholds_are_the_documented_ones() -> None:
+    """Touching: press over 1 N, or the tip within 0.2 mm of the rim height; on the surface,
+    insert within 0.15 mm of the axis; 0.5 mm below the rim, insert wherever the tip is.
+    Catches dropping either clause of the contact test or a looser alignment tolerance."""
+    assert phase_of(state((3, 0, 3), force=(0, 0, -1.5)), CFG) == "align"
+    assert phase_of(state((3, 0, 3), force=(0, 0, -0.5)), CFG) == "approach"
+    assert phase_of(state((3, 0, 0.1)), CFG) == "align"
+    assert phase_of(state((3, 0, 0.3)), CFG) == "approach"
+    assert phase_of(state((0.1, 0, 0.05)), CFG) == "insert"
+    assert phase_of(state((0.2, 0, 0.05)), CFG) == "align"
+    assert phase_of(state((1.0, 0, -0.6)), CFG) == "insert"
+    assert phase_of(state((1.0, 0, -0.4)), CFG) == "align"
+
+
+def test_it_backs_off_only_above_12_newtons() -> None:
+    """The README's threshold: 11 N of press on the surface leaves the descent to the press depth, 13 N lifts."""
+    below, _ = label(state((3, 0, 0.05), force=(0, 0, -11)), CFG, MAX_STEP)
+    above, _ = label(state((3, 0, 0.05), force=(0, 0, -13)), CFG, MAX_STEP)
+    assert below[2] == pytest.approx(-CFG.press_depth - 0.00005, abs=1e-9)  # towards 0.6 mm below the rim
+    assert above[2] == pytest.approx(CFG.backoff_step, abs=1e-9)
+
+
+def test_a_blocked_descent_brings_the_setpoint_back_to_0_3_mm_below_the_tip() -> None:
+    """Set-point 2.2 mm below the tip (blocked: over 2 mm): the move is 2.2 - 0.3 = 1.9 mm up, under
+    the 2 mm clip, so both the block depth and the settle depth show; 1.8 mm below is still descending."""
+    blocked, _ = label(state((0.1, 0, -4), (0.1, 0, -6.2)), CFG, MAX_STEP)
+    assert blocked[2] == pytest.approx(0.0019, abs=1e-8)
+    descending, _ = label(state((0.1, 0, -4), (0.1, 0, -5.8)), CFG, MAX_STEP)
+    assert descending[2] == pytest.approx(-CFG.insert_step, abs=1e-9)
+
+
+def test_the_episode_interface_tares_at_reset_and_tracks_the_servo() -> None:
+    """``reset`` tares the reading at rest (here biased 3 N along x), ``follow`` hands the servo's
+    set-point over and ``act`` moves it by what it returns. In the hole with only the bias on the
+    sensor: no yield (untared, 3 N would pass the 2 N wall force); the followed set-point 2.2 mm
+    below the tip is blocked (1.9 mm up), and after that move it descends again."""
+    bias = np.array([3.0, 0.0, TARE[2]])
+    expert = ForceAwareExpert(CFG, MAX_STEP)
+    expert.reset({"ee": HOLE + [0.0001, 0, 0.02], "ft": np.r_[bias, 0, 0, 0]}, HOLE)
+    obs = {"ee": HOLE + [0.0001, 0, -0.004], "ft": np.r_[bias, 0, 0, 0]}
+    expert.follow(HOLE + [0.0001, 0, -0.0062])
+    first, phase = expert.act(obs)
+    assert phase == "insert"
+    assert first[0] == pytest.approx(-0.0001, abs=1e-9) and first[2] == pytest.approx(0.0019, abs=1e-8)
+    second, _ = expert.act(obs)
+    assert second[2] == pytest.approx(-CFG.insert_step, abs=1e-9)
+
+
 def _handover(env, seed: int, offset: tuple[float, float], prefix: list[tuple[float, float, float]]) -> tuple[str, float]:
     """Drive the peg with ``prefix`` (m per step), then give the expert the servo's set-point and
     let it finish; the outcome and the peak force after the handover."""

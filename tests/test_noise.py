@@ -69,6 +69,27 @@ def test_the_expert_recovers_from_the_perturbed_states(files: dict[str, Path]) -
         assert len(split.arrays["actions"]) == sum(demos.num_samples(n) for n in demos.split("train"))
 
 
+def test_executed_actions_are_clipped_to_the_action_limit(files: dict[str, Path]) -> None:
+    """What the file says was executed is what the env executed: label plus noise, clipped to
+    +-max_step per axis (the approach's 2 mm steps plus noise reach the limit)."""
+    with open_demos(files["noisy"]) as demos:
+        limit = np.float32(demos.env_config.max_step)
+        executed = np.concatenate([demos.episode(n).executed_actions for n in demos.demos])
+    assert np.abs(executed).max() <= limit
+    assert np.any(np.abs(executed) == limit), "no step reached the limit: the clip would go untested"
+
+
+def test_noise_is_inactive_when_no_episode_or_no_step_may_be_perturbed() -> None:
+    assert NoiseInjection(SIGMA).active
+    assert not NoiseInjection(SIGMA, episodes=0.0).active and not NoiseInjection(SIGMA, steps=0.0).active
+    assert not NoiseInjection((0.0, 0.0, 0.0)).active
+
+
+def test_cli_sigma_is_in_mm_per_axis_x_y_z() -> None:
+    assert NoiseInjection.from_cli("0.5,0.5,0.2").sigma == pytest.approx((0.0005, 0.0005, 0.0002), abs=1e-15)
+    assert NoiseInjection.from_cli("0.3").sigma == pytest.approx((0.0003,) * 3, abs=1e-15)
+
+
 def test_a_fraction_of_episodes_is_noisy_the_same_at_any_worker_count(tmp_path: Path) -> None:
     noise = NoiseInjection(SIGMA, episodes=0.5)
     one = collect(tmp_path / "one.hdf5", 8, seed=5, workers=1, progress=False, noise=noise).out

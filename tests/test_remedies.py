@@ -93,3 +93,49 @@ def test_noise_injection_also_gets_rows_at_k2_and_k3_with_the_eef() -> None:
         assert f"train/{k}.4_resnet+ft_remedy-clip" not in graph.tasks  # clip is a K = 1 remedy
     labels = {q.label for q in remedy_questions(("dart",), ("resnet", "resnet+ft", "resnet+ft-feat"))}
     assert {"K = 2 vs K = 1 with dart, x.1, x.4, x.7", "K = 3 vs K = 1 with dart, x.1, x.4, x.7"} <= labels
+
+
+def test_each_remedy_has_the_settings_its_readme_row_names(tmp_path: Path) -> None:
+    """The README's remedies table: dart 0.3 mm (K = 1, 2, 3), force-dart the force-aware expert
+    with 0.5 mm, dagger 2 rounds x 200 rollouts for 1000 demos at beta 0.5 halved, dagger+dart on
+    dart's demos, shift 4 cached copies of 4 px, chunk H = 4 with temporal ensembling, clip."""
+    from pih.dagger import DaggerConfig
+    from pih.data.noise import NoiseInjection
+    from pih.force_expert import FORCE_AWARE
+    from pih.policies.chunking import ChunkSpec
+    from pih.study.remedies import REMEDIES, dagger_settings
+    from pih.train import TrainConfig
+
+    sigma = lambda name: NoiseInjection.from_dict(REMEDIES[name].collect["noise"]).sigma  # noqa: E731
+    assert sigma("dart") == sigma("dagger+dart") == pytest.approx((0.0003,) * 3)
+    assert REMEDIES["dart"].horizons == (1, 2, 3)
+    assert sigma("force-dart") == pytest.approx((0.0005,) * 3)
+    assert REMEDIES["force-dart"].collect["expert"] == FORCE_AWARE
+    assert REMEDIES["dagger+dart"].data_name == REMEDIES["dart"].data_name
+    for name in ("dagger", "dagger+dart"):
+        dagger = DaggerConfig(train=None, out=tmp_path, **dagger_settings(REMEDIES[name], 1000, None))
+        assert (dagger.rounds, dagger.episodes, dagger.beta_of(1), dagger.beta_of(2)) == (2, 200, 0.5, 0.25), name
+    train = {n: TrainConfig(data=tmp_path / "d.hdf5", controller="resnet+ft", out=tmp_path / n, **REMEDIES[n].train)
+             for n in ("shift", "chunk", "clip")}
+    assert (train["shift"].augment, train["shift"].augment_copies, train["shift"].augment_pad) == ("shift", 4, 4)
+    assert train["chunk"].chunking == ChunkSpec(4, "ensemble") and train["clip"].input_conditioning == "clip"
+
+
+def test_the_remedies_table_puts_each_remedy_under_its_papers_recipe_row() -> None:
+    """Constructed rows: a remedy row appears after the paper's-recipe row of its network ID and
+    names its remedy; a network without remedy rows stays out of the section."""
+    from pih.envs.outcomes import OUTCOMES
+    from pih.study.remedy_report import remedies_markdown
+    from pih.study.report import Pooled, Row
+
+    def row(network_id: str, full: int) -> Row:
+        counts = {o: 0 for o in OUTCOMES} | {"full": full, "touch": 10 - full}
+        return Row(network_id, "", "resnet+ft", 1, True, "random", Pooled(counts, 10))
+
+    lines = remedies_markdown([row("1.4@remedy-dart", 9), row("2.1", 5), row("1.4", 4), row("1.7", 6),
+                               row("1.7@remedy-chunk", 7), row("1.7@remedy-clip", 8)], [])
+    body = [line.split(" | ")[:3] for line in lines if line.startswith("| 1.") or line.startswith("| 2.")]
+    assert body == [["| 1.4", "resnet+ft", "paper's recipe"], ["| 1.4@remedy-dart", "resnet+ft", "dart"],
+                    ["| 1.7", "resnet+ft", "paper's recipe"], ["| 1.7@remedy-chunk", "resnet+ft", "chunk"],
+                    ["| 1.7@remedy-clip", "resnet+ft", "clip"]]
+    assert remedies_markdown([row("1.4", 4)], []) == []
