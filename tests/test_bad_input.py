@@ -97,6 +97,12 @@ def _eval_in(name: str, scene: dict | None = None, **env: object) -> Callable[[I
     return lambda i: _eval("--env-config", _env_config(i, name, scene, **env))(i)
 
 
+def _file(inputs: Inputs, name: str, text: str) -> str:
+    path = inputs.tmp / name
+    path.write_text(text)
+    return str(path)
+
+
 NO_GL = {"MUJOCO_GL": "no-such-backend"}
 
 # id: (argv builder, text the one line must contain, environment of a subprocess or None: in process)
@@ -122,6 +128,10 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "checkpoint-gives-nan-actions": (_eval(run=_nan_checkpoint), "non-finite action [nan, nan, nan] in episode 0",
                                      None),
     "checkpoint-gives-nan-actions-in-workers": (_eval(run=_nan_checkpoint, workers=2), "non-finite action", None),
+    "env-config-missing": (lambda i: _eval("--env-config", str(i.tmp / "nowhere.json"))(i),
+                           "nowhere.json does not exist", None),
+    "env-config-not-an-object": (lambda i: _eval("--env-config", _file(i, "env.json", "[60, 60]"))(i),
+                                 "env.json is not an EnvConfig JSON object", None),
     # names
     "unknown-controller": (_train("{i.demos}", controller="resnet+foo"), "unknown controller 'resnet+foo'", None),
     "unknown-preset": (lambda i: ["reproduce", "--preset", "huge", "--out", str(i.tmp / "study"), "--no-progress"],
@@ -142,6 +152,16 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
                                            str(i.tmp / "study"), "--no-progress"], "episodes must be >= 1", None),
     "zero-epochs-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--epochs", "0", "--out",
                                          str(i.tmp / "study"), "--no-progress"], "epochs must be >= 1", None),
+    "zero-seeds-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--seeds", "0", "--out",
+                                        str(i.tmp / "study"), "--no-progress"], "seeds must be >= 1", None),
+    "zero-workers-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--workers", "0", "--out",
+                                          str(i.tmp / "study"), "--no-progress"],
+                               "--workers must be >= 1, got 0", None),
+    "zero-workers-eval": (_eval(workers=0), "--workers must be >= 1, got 0", None),
+    "unknown-hole-eval": (_eval("--hole", "diagonal"), "unknown --hole 'diagonal'; use fixed, random or auto", None),
+    "zero-threads-train": (_train("{i.demos}", "--threads", "0"), "--threads must be >= 1", None),
+    "compare-out-is-a-folder": (lambda i: ["compare", str(i.tmp / "a"), str(i.tmp / "b"), "--out", str(i.tmp)],
+                                "is a folder; give a file name", None),
     "horizon-0": (_train("{i.demos}", "--horizon", "0"), "horizon must be >= 1", None),
     "augment-unknown": (_train("{i.demos}", "--augment", "crop"), "augment must be one of none, shift, not 'crop'",
                         None),

@@ -92,3 +92,72 @@ def test_real_pushes_off_axis_are_classified_as_pushed_misaligned() -> None:
     records = [r.to_dict() for r in run_chunk(down, EnvConfig(), [0, 1], settings)]
     assert [r["outcome"] for r in records] == ["force_abort", "force_abort"]
     assert [failure_mode(r) for r in records] == ["pushed_misaligned", "pushed_misaligned"]
+
+
+# ------------------------------------------------------------------ each clause of the docstring, at its edges
+ENTERED = [0, 0, 0, 1.5, 3.0, 3.9, 3.9, 3.9]
+"""Depth (mm) of a 7-step episode that entered the hole and stopped short of full depth."""
+
+
+def test_jammed_needs_no_stop_when_the_force_rises_against_the_wall() -> None:
+    """At the step limit (no stop), on the wall, force rising over the last window: jammed (a
+    classifier that asks for the stop alone calls it partial)."""
+    e = _episode("partial", 7, depth=ENTERED, lateral=[5, 3, 1, 0.3, 0.3, 0.3, 0.3, 0.3],
+                 force=[0, 0, 3, 3, 5, 10, 15, 20])
+    assert failure_mode(e) == "jammed"
+
+
+def test_jammed_needs_the_tip_against_the_wall() -> None:
+    """The stop tripped with the force rising, but near the axis: partial, not jammed."""
+    e = _episode("force_abort", 7, depth=ENTERED, lateral=[5, 3, 1, 0.1, 0.1, 0.1, 0.1, 0.1],
+                 force=[0, 0, 3, 3, 5, 20, 35, 51], stop=True)
+    assert failure_mode(e) == "partial"
+
+
+def test_at_least_a_quarter_millimetre_off_the_axis_is_against_the_wall() -> None:
+    """The README's jammed: tip at least 0.25 mm off the axis; 0.24 mm is near it (partial)."""
+    for lateral, mode in ((0.25, "jammed"), (0.24, "partial")):
+        e = _episode("force_abort", 7, depth=ENTERED, lateral=[5, 3, 1] + [lateral] * 5,
+                     force=[0, 0, 3, 3, 5, 20, 35, 51], stop=True)
+        assert failure_mode(e) == mode, lateral
+
+
+def test_a_force_that_rose_before_the_last_window_is_not_rising() -> None:
+    """Force judged over the last ``window`` steps only: risen early, then steady, at the step limit."""
+    e = _episode("partial", 7, depth=ENTERED, lateral=[0.35] * 8, force=[0, 0, 3, 10, 20, 20, 20, 20])
+    assert failure_mode(e) == "partial"
+
+
+def test_entered_is_deeper_than_entry_depth_at_any_step() -> None:
+    """A peg that went 2 mm in and came back up entered; one that reached exactly the entry depth
+    (1 mm, the outcome's) or half of it did not (then it is judged on the surface: pushed)."""
+    back_up = _episode("touch", 7, depth=[0, 0, 0, 1.5, 2.0, 0.5, 0.2, 0.2], lateral=[0.1] * 8, force=[3.0] * 8)
+    assert failure_mode(back_up) == "partial"
+    assert T.entry_depth == 1.0
+    for peak in (T.entry_depth, 0.5):
+        e = _episode("force_abort", 7, depth=[0, 0, 0, peak, peak, peak, peak, peak], lateral=[0.8] * 8,
+                     pressing=9.5, stop=True)
+        assert failure_mode(e) == "pushed_misaligned", peak
+
+
+def test_drifting_needs_the_error_to_double_too() -> None:
+    """Grown by 2.5 mm (over ``drift``) but from 3.0 to 5.5 mm (under twice): not drifted."""
+    assert failure_mode(_episode("touch", 6, lateral=[10, 6, 3.0, 3.5, 4.5, 5.0, 5.5])) == "stalled"
+
+
+def test_misaligned_is_more_than_half_the_clearance_and_pressing_at_least_blocked() -> None:
+    """Half the 0.7 mm clearance is 0.35 mm: 0.5 mm off the axis pressing is pushed_misaligned,
+    exactly 0.35 mm is not; a set-point exactly ``blocked`` (1 mm) below the tip presses."""
+    assert T.half_clearance == pytest.approx(0.35)
+    assert failure_mode(_episode("touch", 20, lateral=[0.5] * 21, pressing=9.5)) == "pushed_misaligned"
+    assert failure_mode(_episode("touch", 20, lateral=[T.half_clearance] * 21, pressing=9.5)) == "stalled"
+    assert failure_mode(_episode("touch", 20, lateral=[0.8] * 21, pressing=T.blocked)) == "pushed_misaligned"
+
+
+def test_a_landing_impact_needs_the_stop() -> None:
+    """A short episode (a small step limit) that ended soon after touching, without a stop, is no
+    landing impact; a record without ``protective_stop`` reads the stop from a force_abort outcome."""
+    assert failure_mode(_episode("touch", 4, contact_from=2)) == "stalled"
+    e = _episode("force_abort", 6, contact_from=5, stop=True)
+    del e["protective_stop"]
+    assert failure_mode(e) == "landing_impact"

@@ -195,3 +195,38 @@ def test_feature_cache_records_weights_dataset_versions_and_commit(real_demos: P
     assert {k: meta.get(k) for k in VERSIONS if k != "mujoco_version"} == {
         k: v for k, v in VERSIONS.items() if k != "mujoco_version"}
     assert meta.get("git_commit") == git_commit()
+
+
+def _git_commit_of_a_copy(root: Path) -> str | None:
+    """git_commit() of a fresh copy of pih/provenance.py placed at ``root/src/pih`` (it reads the
+    checkout two folders above its file)."""
+    import importlib.util
+
+    import pih.provenance
+
+    target = root / "src" / "pih" / "provenance.py"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(Path(pih.provenance.__file__).read_text())
+    spec = importlib.util.spec_from_file_location(f"provenance_copy_{abs(hash(str(root)))}", target)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.git_commit()
+
+
+def test_git_commit_is_marked_dirty_exactly_when_a_tracked_file_changed(tmp_path: Path) -> None:
+    """A constructed checkout: clean -> the commit; an untracked file -> still the commit; a
+    tracked file changed -> ``+dirty``; no checkout -> None."""
+    assert _git_commit_of_a_copy(tmp_path / "plain") is None
+    repo = tmp_path / "repo"
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    _git_commit_of_a_copy(repo)
+    (repo / "README.md").write_text("committed")
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    subprocess.run([*git, "add", "-A"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert _git_commit_of_a_copy(repo) == head
+    (repo / "notes.txt").write_text("untracked")
+    assert _git_commit_of_a_copy(repo) == head
+    (repo / "README.md").write_text("changed")
+    assert _git_commit_of_a_copy(repo) == head + "+dirty"

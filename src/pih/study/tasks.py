@@ -135,14 +135,6 @@ class Graph:
             keys[task.name] = task_key(task, {d: keys[d] for d in task.deps})
         return keys
 
-    def downstream(self, names: Sequence[str]) -> set[str]:
-        """``names`` and every task that (transitively) depends on one of them."""
-        out = set(names)
-        for task in self.tasks.values():
-            if any(d in out for d in task.deps):
-                out.add(task.name)
-        return out
-
 
 def task_key(task: Task, dep_keys: Mapping[str, str]) -> str:
     """SHA-256 (hex) of the task's kind, params, its deps' keys and :data:`TASK_VERSION`."""

@@ -1,0 +1,66 @@
+"""Crash-safe file output (pih.io): a failed write leaves the old file and no temporary file, a
+new file is never put over one that appeared meanwhile, artefacts get ordinary permissions, and a
+killed write's leftovers are found and removed for their target alone."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from pih.errors import PihError
+from pih.io import atomic_path, new_file_path, remove_stale, write_json
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_a_write_that_fails_leaves_the_old_file_and_no_temporary_file(tmp_path: Path) -> None:
+    target = tmp_path / "results.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError, match="disk full"):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half of the new")
+            raise RuntimeError("disk full")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+
+
+def test_a_finished_write_replaces_the_file_with_ordinary_permissions(tmp_path: Path) -> None:
+    """mkstemp's files are 0600; an artefact (a record, a checkpoint) is readable as any file the
+    user writes (0666 less the umask), so a study folder can be shared."""
+    target = tmp_path / "eval.json"
+    target.write_text("old")
+    write_json(target, {"n": 2})
+    assert target.read_text() == '{\n  "n": 2\n}\n'
+    assert (target.stat().st_mode & 0o777) == 0o666 & ~_umask()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json"]
+
+
+def test_a_new_file_is_never_put_over_one_that_appeared_meanwhile(tmp_path: Path) -> None:
+    target = tmp_path / "demos.hdf5"
+    with pytest.raises(PihError, match="appeared while it was being written; it was left as it is"):
+        with new_file_path(target) as tmp:
+            tmp.write_bytes(b"ours")
+            target.write_bytes(b"someone else's")  # another process got there first
+    assert target.read_bytes() == b"someone else's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.hdf5"]
+    with new_file_path(tmp_path / "new.hdf5") as tmp:
+        tmp.write_bytes(b"ours")
+    assert (tmp_path / "new.hdf5").read_bytes() == b"ours"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.hdf5", "new.hdf5"], "no temporary file left"
+
+
+def test_remove_stale_deletes_only_the_leftovers_of_its_target(tmp_path: Path) -> None:
+    target = tmp_path / "feat.safetensors"
+    for name in (".tmp-feat.safetensors.a1", ".tmp-feat.safetensors.b2", ".tmp-feat.safetensors2.c3",
+                 ".tmp-other.safetensors.d4", "feat.safetensors"):
+        (tmp_path / name).write_bytes(b"x")
+    assert remove_stale(target) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".tmp-feat.safetensors2.c3", ".tmp-other.safetensors.d4",
+                                                          "feat.safetensors"]
+    assert remove_stale(tmp_path / "nowhere" / "x.json") == 0
