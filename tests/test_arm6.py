@@ -121,6 +121,21 @@ def test_workspace_lies_inside_the_reach_away_from_singularities() -> None:
         assert abs(deg[4]) > 20, (p, deg)
 
 
+def test_the_closed_form_ik_alone_is_exact_over_the_setpoint_box() -> None:
+    """:func:`arm6.analytic_ik` by itself (no DLS refinement after it) puts the compiled model's tip
+    site on the target with the hand frame the base frame (tool straight down, no yaw): MuJoCo's
+    forward kinematics checks the closed form."""
+    model = build_model(ARM)
+    data = mujoco.MjData(model)
+    qadr = [model.jnt_qposadr[model.joint(j).id] for j in arm6.JOINTS]
+    site = model.site(NAMES.tip_site).id
+    for p in _box_points(ARM.setpoint_box(), 3):
+        data.qpos[qadr] = arm6.analytic_ik(ARM, p)
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(data.site_xpos[site], p, atol=1e-12)
+        np.testing.assert_allclose(data.site_xmat[site], np.eye(3).ravel(), atol=1e-12)
+
+
 _R = ARM.reach()
 _HEIGHTS = (ARM.platform_height - ARM.hole_depth, ARM.platform_height + 0.02, _R[2, 1])
 TRACK_POINTS = [np.array([x, y, z]) for x, y in itertools.product(_R[0], _R[1]) for z in _HEIGHTS[1:]] + [
@@ -163,18 +178,18 @@ def test_each_command_adds_delta_to_the_setpoint_and_is_clipped_to_the_box() -> 
 
 
 # ------------------------------------------------------------------ stiffness and the stop
-def _press(depth: float, xy: tuple[float, float]) -> float:
+def _press(depth: float, xy: tuple[float, float], cfg: SceneConfig = ARM) -> float:
     """Contact force (N) with the set-point ``depth`` m below the platform's flat top at ``xy``."""
-    model, data, robot = _arm()
+    model, data, robot = _arm(cfg)
     hole = np.array([xy[0] - 0.025, xy[1], 0.0])  # the tip rests 25 mm from the hole, on the flat top
     model.body_pos[model.body(NAMES.platform_body).id] = hole
-    surface = np.array([xy[0], xy[1], ARM.platform_height])
+    surface = np.array([xy[0], xy[1], cfg.platform_height])
     robot.reset(data, surface + [0.0, 0.0, 0.001])
     robot.command(data, np.array([0.0, 0.0, -0.001 - depth]))
     mujoco.mj_step(model, data, nstep=1500)
     assert not data.warning.number.any()
     wrench = ForceTorqueSensor(model).true_wrench(data)
-    return float(np.linalg.norm(wrench[:3] - [0.0, 0.0, ARM.peg_mass * 9.81]))
+    return float(np.linalg.norm(wrench[:3] - [0.0, 0.0, cfg.peg_mass * 9.81]))
 
 
 @pytest.mark.parametrize(("xy", "low", "high"), [
@@ -187,6 +202,13 @@ def test_pressing_1mm_past_contact_gives_a_force_comparable_to_the_cartesian_ser
     force = _press(0.001, xy)
     assert low < force < high, force
     assert _press(0.002, xy) == pytest.approx(2 * force, rel=0.1)  # a spring: linear in the depth
+
+
+def test_the_arm_s_stiffness_follows_servo_kp() -> None:
+    """The joint stiffness is scaled by ``servo_kp / 5000``: half the servo_kp, half the force
+    pressing 1 mm past contact at the workspace centre."""
+    assert _press(0.001, (0.40, 0.0), ARM.replace(servo_kp=2500.0)) == pytest.approx(
+        _press(0.001, (0.40, 0.0)) / 2, rel=0.1)
 
 
 def test_a_setpoint_pushed_into_the_platform_trips_the_protective_stop() -> None:

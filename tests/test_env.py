@@ -196,6 +196,7 @@ def test_explicit_peg_offset_and_hole(env: PegInHoleEnv) -> None:
         ({"peg_offset": (0.0, 0.0, 0.0)}, "two finite numbers"),
         ({"peg_offset": (float("inf"), 0.0)}, "two finite numbers"),
         ({"peg_offset": (0.5, 0.0)}, "out of the robot's reach"),
+        ({"peg_offset": (0.0, -0.5)}, "out of the robot's reach"),
         ({"pegoffset": (0.0, 0.0)}, "unknown reset options"),
     ],
 )
@@ -243,6 +244,37 @@ def test_depth_is_zero_off_the_hole_and_peak_force_is_the_largest_so_far(env: Pe
     assert peaks == sorted(peaks) and peaks[-1] == pytest.approx(5000.0 * 0.008, abs=0.5)  # kp * depth
 
 
+def test_a_peg_resting_on_the_rim_is_aligning_not_inserting(env: PegInHoleEnv) -> None:
+    """0.45 mm off the axis (over half the clearance) the peg lands on the rim: its tip is within
+    the hole's radius of the axis and, by the contact's penetration, a few um below the rim, yet it
+    has not entered: phase ``align`` and outcome ``touch`` (``insert`` starts past ``entry_depth``;
+    catches a phase read from any depth > 0)."""
+    env.reset(seed=0, options={"peg_offset": (0.00045, 0.0)})
+    for _ in range(12):  # 2 mm under the rim after 11 steps: pressed, under the stop
+        _, _, terminated, _, info = env.step(DOWN)
+    assert not terminated and (info["outcome"], info["phase"]) == ("touch", "align")
+    assert 0.0 < env.progress.max_depth < env.config.outcomes.entry_depth  # the case the phase must read
+
+
+def test_trace_state_measures_from_the_hole_axis_and_less_the_weight(env: PegInHoleEnv) -> None:
+    """``lateral_error`` is the tip's horizontal distance from the hole's axis (a hole away from
+    y = 0, so each coordinate is compared with its own); ``contact_force`` is the period-mean wrench
+    less the peg's weight: 0 in free air, kp x 1 mm pressed 1 mm past contact on the flat top."""
+    dx, dy = 0.012, -0.005
+    env.reset(seed=0, options={"hole": (0.45, -0.07), "peg_offset": (dx, dy)})
+    env.step(np.zeros(3))
+    state = env.trace_state()
+    assert state["lateral_error"] == pytest.approx(math.hypot(dx, dy), abs=1e-6) == env.lateral_error()
+    assert state["contact_force"] < 0.01 and not state["contact"]
+    for _ in range(10):
+        env.step(DOWN)  # set-point at the rim
+    env.step(np.array([0.0, 0.0, -0.001]))
+    for _ in range(5):
+        env.step(np.zeros(3))
+    state = env.trace_state()
+    assert state["contact"] and state["contact_force"] == pytest.approx(env.config.scene.servo_kp * 0.001, abs=0.4)
+
+
 @pytest.mark.parametrize("friction", [0.3, 1.0])
 def test_sliding_reads_the_press_force_and_coulomb_friction(friction: float) -> None:
     """Pressed 1 mm past contact (5 N) and dragged at 30 mm/s, the ``ft`` observation reads the
@@ -282,6 +314,8 @@ def test_full_insertion_terminates_with_reward_one(env: PegInHoleEnv) -> None:
     assert info["outcome"] == "full" and info["depth"] >= env.config.outcomes.full_depth
     assert rewards[-1] == 1.0 and sum(rewards) == 1.0
     assert steps < 20
+    _, reward, terminated, _, info = env.step(DOWN)  # stepped on past the end: no second reward
+    assert (reward, terminated, info["outcome"]) == (0.0, True, "full")
 
 
 def test_pressing_on_the_surface_terminates_with_force_abort(env: PegInHoleEnv) -> None:

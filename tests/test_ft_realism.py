@@ -86,6 +86,34 @@ def test_filter_step_response_has_its_time_constant() -> None:
     np.testing.assert_allclose(chain.step(half, DT), 1 - math.exp(-25 * SUB / tau), rtol=1e-12)
 
 
+def test_reset_settles_the_filter_at_the_wrench_at_rest() -> None:
+    """A sensor that has been on for a while: with no bias, drift or noise the reading at reset is
+    the wrench at rest, and a held rest wrench stays there (catches a filter started at zero)."""
+    chain = _chain()
+    rest = np.array([0.3, -0.2, 0.49, 0.01, -0.02, 0.003])
+    np.testing.assert_array_equal(chain.reset(rest, np.random.default_rng(0)), rest)
+    np.testing.assert_allclose(chain.step(np.tile(rest, (int(round(DT / SUB)), 1)), DT), rest, rtol=1e-12)
+
+
+def test_the_env_drifts_at_the_set_rate_for_its_own_control_period() -> None:
+    """In the environment, at a 0.1 s control period, the drift's increments per observation have
+    std ``drift sqrt(0.1 s)``: the env hands the chain the period it ran (catches the substep or a
+    fixed 0.05 s passed instead). In free air, without bias or noise, the reading at reset is the
+    peg's weight and each change is the drift's increment."""
+    drift, period = 0.2, 0.1
+    cfg = EnvConfig(observe_image=False, control_period=period,
+                    ft_realism=FTRealism(noise_std=ZERO, bias_std=ZERO, drift=(drift,) * 6))
+    env = PegInHoleEnv(cfg)
+    try:
+        obs, _ = env.reset(seed=0)
+        np.testing.assert_allclose(obs["ft"], [0, 0, cfg.scene.peg_mass * 9.81, 0, 0, 0], atol=1e-6)
+        readings = [obs["ft"]] + [env.step(np.zeros(3))[0]["ft"] for _ in range(150)]
+    finally:
+        env.close()
+    increments = np.diff(np.array(readings, dtype=float), axis=0)  # 900 samples: std within 2.4 %
+    assert increments.std() == pytest.approx(drift * math.sqrt(period), rel=0.15)
+
+
 def test_bad_settings_are_one_line_errors() -> None:
     with pytest.raises(PihError, match="noise_std must be six finite numbers"):
         FTRealism(noise_std=(0.1, 0.1, 0.1))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads)
 import dataclasses
+import math
 
 import mujoco
 import numpy as np
@@ -12,8 +13,8 @@ import pytest
 
 from pih.envs.peg_in_hole import EnvConfig, PegInHoleEnv
 from pih.sim.ft_realism import FTRealism
-from pih.sim.randomize import DISTRACTORS, PARKED_Z, build_randomizable_model
-from pih.sim.scene import SceneConfig, build_model
+from pih.sim.randomize import DISTRACTORS, PARKED_Z, RANGES, SceneRandomizer, build_randomizable_model
+from pih.sim.scene import NAMES, SceneConfig, build_model
 
 STEPS = 45
 """Long enough for the peg to land on the platform and press (contact forces in the F/T)."""
@@ -114,6 +115,68 @@ def test_distractors_are_visual_only_and_off_the_platform() -> None:
         assert 40 <= shown <= 80  # one or two per episode
     finally:
         env.close()
+
+
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> float:
+    return math.degrees(math.acos(min(1.0, float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v))))))
+
+
+def test_every_drawn_quantity_stays_in_its_documented_range() -> None:
+    """Over 200 draws, against the nominal values of a fresh model: table colour and checker size,
+    the platform's jitter, the key light's tilt and the light gains, the camera mount's shift and
+    turn, the distractors (one or two, at most ``distractor_reach`` beyond the platform's edge),
+    the exposure times white balance (per channel) and the pixel noise each stay inside
+    :data:`RANGES`, and the wide ones reach most of it."""
+    scene, r = SceneConfig(), RANGES
+    nominal, model = build_randomizable_model(scene), build_randomizable_model(scene)
+    randomizer = SceneRandomizer(model)
+    table, platform = model.material("table").id, model.material("platform").id
+    light, cam = model.light("key").id, model.camera(NAMES.camera).id
+    geoms, hole = [model.geom(n).id for n in DISTRACTORS], np.array(scene.train_hole_xy)
+    seen: dict[str, list] = {k: [] for k in ("tilt", "gain", "shift", "turn", "shown", "reach", "balance")}
+    for seed in range(200):
+        randomizer.draw(model, hole, scene.platform_half_size, np.random.default_rng(seed))
+        assert np.all((r.table_rgb[0] <= model.mat_rgba[table, :3]) & (model.mat_rgba[table, :3] <= r.table_rgb[1]))
+        assert r.texrepeat[0] <= model.mat_texrepeat[table][0] <= r.texrepeat[1]
+        jitter = model.mat_rgba[platform, :3] - nominal.mat_rgba[platform, :3]
+        assert np.abs(jitter).max() <= r.platform_rgb_jitter + 1e-6  # float32 colours
+        seen["tilt"].append(_angle_deg(model.light_dir[light], nominal.light_dir[light]))
+        gain = model.light_diffuse[light] / nominal.light_diffuse[light]
+        ambient = np.array(model.vis.headlight.ambient) / np.array(nominal.vis.headlight.ambient)
+        seen["gain"] += [*gain, *ambient]
+        seen["shift"].append(np.abs(model.cam_pos[cam] - nominal.cam_pos[cam]).max())
+        turn = np.zeros(4)
+        mujoco.mju_mulQuat(turn, nominal.cam_quat[cam] * [1, -1, -1, -1], model.cam_quat[cam])
+        seen["turn"].append(math.degrees(2 * math.acos(min(1.0, abs(turn[0])))))
+        shown = [g for g in geoms if model.geom_pos[g][2] != PARKED_Z]
+        seen["shown"].append(len(shown))
+        seen["reach"] += [np.abs(model.geom_pos[g][:2] - hole).max() - scene.platform_half_size for g in shown]
+        wb = (1 - r.white_balance, 1 + r.white_balance)
+        gains = randomizer.gains
+        assert np.all(r.exposure[0] * wb[0] - 1e-9 <= gains) and np.all(gains <= r.exposure[1] * wb[1] + 1e-9)
+        seen["balance"].append(gains.max() / gains.min())
+        assert r.pixel_noise[0] <= randomizer.noise_std <= r.pixel_noise[1]
+    for name, bound in (("tilt", r.light_tilt_deg), ("shift", r.mount_shift), ("turn", r.mount_turn_deg),
+                        ("reach", r.distractor_reach)):
+        assert 0.8 * bound < max(seen[name]) <= bound + 1e-6, (name, max(seen[name]))
+    assert r.light_gain[0] - 1e-6 <= min(seen["gain"]) and max(seen["gain"]) <= r.light_gain[1] + 1e-6
+    assert set(seen["shown"]) == {1, 2}
+    assert 1.05 < max(seen["balance"]) <= wb[1] / wb[0] + 1e-9  # the channels are balanced apart
+
+
+def test_camera_effects_saturate_instead_of_wrapping() -> None:
+    """Gains and noise are clipped to 0..255 before the uint8 cast: a black frame stays dark under
+    negative noise and a white one reads min(255, 255 x gain), never wrapped round."""
+    scene = SceneConfig()
+    model = build_randomizable_model(scene)
+    randomizer = SceneRandomizer(model)
+    for seed in range(5):
+        randomizer.draw(model, np.array(scene.train_hole_xy), scene.platform_half_size, np.random.default_rng(seed))
+        bound = 6 * randomizer.noise_std + 1
+        assert randomizer.camera(np.zeros((60, 60, 3), np.uint8)).max() <= bound
+        white = randomizer.camera(np.full((60, 60, 3), 255, np.uint8)).astype(float)
+        for c in range(3):
+            assert np.abs(white[..., c] - min(255.0, 255 * randomizer.gains[c])).max() <= bound
 
 
 def test_check_env_passes_under_the_real_conditions() -> None:

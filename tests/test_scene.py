@@ -178,6 +178,19 @@ def test_setpoint_may_go_deep_into_the_platform_but_not_the_joints() -> None:
     assert model.jnt_range[z, 0] < cfg.platform_height - cfg.hole_depth  # the tip can reach the floor
 
 
+def test_cartesian_setpoint_stops_at_the_edge_of_its_box() -> None:
+    """Commands past the set-point box leave the set-point on its edge (no wind-up): one step back
+    moves it back by that step."""
+    cfg = SceneConfig()
+    model, data, servo, _ = _sim(cfg)
+    servo.reset(data, _hole(cfg) + [0.0, 0.0, 0.02])
+    edge = cfg.setpoint_box()[0, 1]
+    for _ in range(100):  # 200 mm along +x: the box ends 160 mm from the hole
+        servo.command(data, np.array([0.002, 0.0, 0.0]))
+    assert servo.setpoint(data)[0] == pytest.approx(edge, abs=1e-12)
+    assert servo.command(data, np.array([-0.002, 0.0, 0.0]))[0] == pytest.approx(edge - 0.002, abs=1e-12)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -196,6 +209,9 @@ def test_setpoint_may_go_deep_into_the_platform_but_not_the_joints() -> None:
         ({"servo_kp": 1e7}, "servo_kp is too stiff for the timestep"),
         ({"camera_pos": (0.0, 0.0)}, "camera_pos must be 3 finite numbers"),
         ({"peg_length": 0.01}, "peg_length must exceed hole_depth"),
+        ({"clearance": 0.01}, "clearance must be smaller than the peg diameter"),
+        ({"hole_depth": 0.03}, "hole_depth must be below platform_height"),
+        ({"render_buffer": 30}, "render_buffer must be >= image_size"),
     ],
 )
 def test_invalid_scene_settings_raise_a_clear_pih_error(kwargs: dict, message: str) -> None:
@@ -394,6 +410,13 @@ def test_noiseless_reading_draws_nothing_and_saturates_at_the_range() -> None:
     reading = sensor.measure(np.array([0.0, 500.0, -1.0, 0.0, -50.0, 0.0]), rng)
     assert rng.bit_generator.state == state  # the env's other draws do not depend on the sensor
     np.testing.assert_array_equal(reading, [0.0, RANGE[1], 0.0, 0.0, -RANGE[4], 0.0])
+
+
+def test_readings_saturate_at_the_rated_200_n_and_10_n_m() -> None:
+    """The documented range, by value: 150 N and 9.5 N*m pass, 250 N and 12 N*m read as 200 N and 10 N*m."""
+    sensor = ForceTorqueSensor(build_model(SceneConfig()))
+    reading = sensor.measure(np.array([150.0, -199.0, -250.0, 9.5, -9.9, -12.0]), np.random.default_rng(0))
+    np.testing.assert_array_equal(reading, [150.0, -199.0, -200.0, 9.5, -9.9, -10.0])
 
 
 @pytest.mark.parametrize(

@@ -182,6 +182,10 @@ def test_per_episode_tilt_keeps_start_and_hole_and_draws_from_its_own_stream() -
     assert straight.peg_tilt == (0.0, 0.0)
     tilted.reset(seed=7)
     assert tilted.peg_tilt == tilts[7]  # one seed, one tilt
+    fixed = _env(1.5, peg_tilt_azimuth_deg=30.0)
+    fixed.reset(seed=0)
+    assert fixed.peg_tilt == (1.5, 30.0)  # without tilt_max_deg: the scene's fixed tilt
+    fixed.close()
     angles, azimuths = np.array(tilts).T
     assert 0 <= angles.min() and angles.max() <= 2.0 and 0 <= azimuths.min() and azimuths.max() < 360
     assert abs(angles.mean() - 1.0) < 0.12 and abs(azimuths.mean() - 180) < 22  # uniform (3 std)
