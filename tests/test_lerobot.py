@@ -574,3 +574,15 @@ def test_data_columns_are_of_the_types_info_json_declares(exported: Path) -> Non
         else:
             assert kind == pa.list_(arrow[feature["dtype"]], feature["shape"][0]), key
     assert (info["data_files_size_in_mb"], info["video_files_size_in_mb"]) == (100, 200)
+
+
+def test_frames_per_second_is_the_control_rate_and_must_be_whole() -> None:
+    """LeRobot's ``fps`` is an integer: 1 / control_period when that is whole (within float error:
+    0.1 s gives 10), one clear error otherwise (0.03 s would be 33.3 frames per second)."""
+    from pih.data.lerobot.writer import fps_of
+    from pih.envs.peg_in_hole import EnvConfig
+    from pih.errors import PihError
+
+    assert [fps_of(EnvConfig(control_period=p)) for p in (0.05, 0.1, 0.02)] == [20, 10, 50]
+    with pytest.raises(PihError, match="control_period 0.03 s gives 33.3333"):
+        fps_of(EnvConfig(control_period=0.03))

@@ -93,6 +93,15 @@ def test_presets_and_overrides() -> None:
         resolve("paper", epochs=0)
 
 
+def test_remedies_and_conditions_reach_the_study_settings() -> None:
+    """``pih reproduce --remedies dart,clip --conditions real`` is the preset with those two fields
+    changed and nothing else (a resolve that dropped either ran the plain study, silently)."""
+    study = resolve("smoke", remedies=("dart", "clip"), conditions="real")
+    assert (study.remedies, study.conditions) == (("dart", "clip"), "real")
+    assert dataclasses.replace(study, remedies=(), conditions="ideal") == PRESETS["smoke"]
+    assert tasks.build_graph(study).keys() != tasks.build_graph(PRESETS["smoke"]).keys()
+
+
 # ------------------------------------------------------------------ the store and execute()
 FAIL: set[str] = set()
 """Names of tasks the counting kind fails (outside the params, so the key stays the same)."""
