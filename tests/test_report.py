@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from figure_check import assert_figure
-from pih.envs.outcomes import OUTCOMES
+from pih.envs.outcomes import OUTCOMES, PAPER_GRADES
 from pih.study import report
 from pih.study.paper_table import CONTROLLER_ORDER, TABLE2, network_id, paper_row
 
@@ -225,3 +225,169 @@ def test_success_figure_draws_rows_at_100_and_0_percent(tmp_path) -> None:
     evals.add("1.2", "fixed", _record(0, n=150), seed=0)
     path = report.figure_success(report.build_rows(evals), tmp_path / "s.png")
     assert path.is_file() and path.stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ the paper's numbers, value for value
+PAPER_TABLE2 = """
+1.1 & 1-step-ahead ResNet & 30 & 0 & 70 & yes
+1.2 & 1-step-ahead ResNet + ee + FT & 55 & 15 & 30 & no
+1.3 & 1-step-ahead ResNet + ee & 50 & 0 & 50 & no
+1.4 & 1-step-ahead ResNet + FT & 75 & 0 & 25 & yes
+1.5 & 1-step-ahead ResNet + ee + FT features & 55 & 10 & 35 & no
+1.6 & 1-step-ahead ResNet + ee features & 45 & 20 & 35 & no
+1.7 & 1-step-ahead ResNet +  FT features & 70 & 0 & 30 & yes
+2.1 & 2-step-ahead ResNet& 95 & 0 & 5 & yes
+2.2 & 2-step-ahead ResNet + ee + FT & 100 & 0 & 0 & no
+2.3 & 2-step-ahead ResNet + ee & 75 & 5 & 20 & no
+2.4 & 2-step-ahead ResNet + FT & 100 & 0 & 0 & yes
+2.5 & 2-step-ahead ResNet + ee + FT features & 85 & 5 & 10 & no
+2.6 & 2-step-ahead ResNet + ee features & 80 & 0 & 20 & no
+2.7 & 2-step-ahead ResNet + FT features & 95 & 0 & 5 & yes
+3.1 & 3-step-ahead ResNet & 85 & 0 & 15 & yes
+3.2 & 3-step-ahead ResNet + ee + FT & 100 & 0 & 0 & no
+3.3 & 3-step-ahead ResNet + ee & 100 & 0 & 0 & no
+3.4 & 3-step-ahead ResNet + FT & 80 & 0 & 20 & yes
+3.5 & 3-step-ahead ResNet + ee + FT features & 85 & 5 & 10 & no
+3.6 & 3-step-ahead ResNet + ee features & 90 & 0 & 10 & no
+3.7 & 3-step-ahead ResNet + FT features & 100 & 0 & 0 & yes
+"""
+"""Table 2 of the paper (``shared/seed/000_5d044796c0c4655e.txt``, its LaTeX rows with the bold
+markup dropped, the paper's spacing kept), transcribed a second time, independently of TABLE2."""
+
+
+def test_table2_is_the_papers_table_value_for_value() -> None:
+    """Every row's ID, description, full / partial / touch % and goal independence is the paper's:
+    a changed number in any row (one the spot checks above do not read) fails here."""
+    paper = []
+    for line in PAPER_TABLE2.strip().splitlines():
+        nid, desc, full, partial, touch, gi = (c.strip() for c in line.split("&"))
+        paper.append((nid, " ".join(desc.replace("ResNet", "ResNet ").split()), int(full), int(partial),
+                      int(touch), gi == "yes"))
+    ours = [(r.network_id, r.description, r.full, r.partial, r.touch, r.goal_independent) for r in TABLE2]
+    assert ours == paper
+
+
+def test_pooled_groups_hold_the_papers_rows_and_the_papers_mean_of_them() -> None:
+    """Each pooled group of the paper's questions holds the rows the README's pooled table names,
+    pools their episodes, grades and stops, and sets the paper's mean of those rows beside ours;
+    the means are the README's (54 / 90 / 91, 70 / 87 / 73 / 80, 82 / 78, 77), worked out by hand
+    from the paper's table. A changed group, a wrong divisor or a lost pooled count fails here."""
+    evals = report.Evals()
+    for row in TABLE2:  # the paper's full insertions, two protective stops (one inside the hole), touches
+        evals.add(row.network_id, "random" if row.goal_independent else "fixed",
+                  _record(row.full // 5, touch=max(0, 18 - row.full // 5)))
+        if not row.goal_independent:
+            evals.add(row.network_id, "random", _record(1, touch=17))
+    rows = report.build_rows(evals)
+    by_id = {r.network_id: r for r in rows}
+    comps = {(c.question, c.group): c for c in report.comparisons(rows)}
+    subs = lambda *s: tuple(f"{k}.{i}" for k in (1, 2, 3) for i in s)  # noqa: E731
+    want = {
+        ("horizon", "K = 1 (1-step loss)"): (tuple(f"1.{i}" for i in range(1, 8)), 54),
+        ("horizon", "K = 2"): (tuple(f"2.{i}" for i in range(1, 8)), 90),
+        ("horizon", "K = 3"): (tuple(f"3.{i}" for i in range(1, 8)), 91),
+        ("modality", "vision only (x.1)"): (subs(1), 70),
+        ("modality", "vision + FT (x.4, x.7)"): (subs(4, 7), 87),
+        ("modality", "vision + ee (x.3, x.6)"): (subs(3, 6), 73),
+        ("modality", "vision + ee + FT (x.2, x.5)"): (subs(2, 5), 80),
+        ("raw vs features", "raw (x.2, x.3, x.4)"): (subs(2, 3, 4), 82),
+        ("raw vs features", "features (x.5, x.6, x.7)"): (subs(5, 6, 7), 78),
+        ("goal independence", "ee-based, hole fixed"): (subs(2, 3, 5, 6), 77),
+        ("goal independence", "ee-based, hole random"): (subs(2, 3, 5, 6), None),
+    }
+    assert set(comps) == set(want)
+    for key, (ids, paper_mean) in want.items():
+        c = comps[key]
+        assert sorted(c.ids) == sorted(ids), key
+        assert (None if c.paper_full is None else round(c.paper_full)) == paper_mean, key
+        parts = [by_id[i].random if key[1].endswith("hole random") else by_id[i].ours for i in ids]
+        assert c.ours.n == 20 * len(ids), key
+        assert dict(c.ours.counts) == {o: sum(p.counts[o] for p in parts) for o in OUTCOMES}, key
+        assert c.ours.stops == sum(p.stops for p in parts) > 0, key
+        assert dict(c.ours.paper_counts) == {g: sum(p.paper_counts[g] for p in parts) for g in PAPER_GRADES}, key
+
+
+def _episode(i: int, outcome: str, grade: str, steps: int, force: float) -> dict:
+    return {"episode": i, "outcome": outcome, "paper_outcome": grade, "protective_stop": outcome == "force_abort",
+            "steps": steps, "peak_force": force}
+
+
+def _graded_record(full: int, full_steps: int, stops_inside: int, stops_surface: int, touch: int,
+                   no_contact: int) -> dict:
+    """Full insertions of ``full_steps`` steps at 5 N, protective stops at 51 N (inside the hole:
+    the paper's partial; on the surface: its touch), touches and no contacts of 150 steps at 10 N."""
+    spec = ([("full", "full", full_steps, 5.0)] * full + [("force_abort", "partial", 60, 51.0)] * stops_inside
+            + [("force_abort", "touch", 60, 51.0)] * stops_surface + [("touch", "touch", 150, 10.0)] * touch
+            + [("no_contact", "no_contact", 150, 10.0)] * no_contact)
+    return {"episodes": [_episode(i, *s) for i, s in enumerate(spec)], "summary": {}}
+
+
+def test_a_rows_cells_are_its_episodes_under_the_papers_grades() -> None:
+    """An ee-based row (1.2) of two seeds, constructed: 14 and 12 of 20 full; seed 0 with 2 stops
+    inside the hole, 2 on the surface, 1 touch, 1 no contact; seed 1 with 7 touches and 1 no
+    contact; its randomised-hole result 1 of 20 per seed; 1-step test losses 0.01 and 0.03.
+    Every markdown cell, CSV field and results.json value is worked out by hand: the paper's touch
+    counts a no contact, the per-seed rates keep seed order, the loss is the seeds' mean, the
+    paper's columns are its 55 / 15 / 30, and the force and step figures read the right episodes."""
+    evals = report.Evals()
+    evals.add("1.2", "fixed", _graded_record(14, 30, 2, 2, 1, 1), seed=0)
+    evals.add("1.2", "fixed", _graded_record(12, 40, 0, 0, 7, 1), seed=1)
+    for seed in (0, 1):
+        evals.add("1.2", "random", _graded_record(1, 50, 0, 0, 19, 0), seed=seed)
+    evals.add("1.4", "random", _graded_record(9, 30, 0, 0, 11, 0), seed=0)
+    rows = report.build_rows(evals, {"1.2": [0.01, 0.03]})
+    md = report.table_markdown(rows, [], "t", [])
+    cells = {c[0]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in md.splitlines()
+                               if line.startswith("| 1."))}
+    header = [c.strip() for c in md.splitlines()[2].split("|")[1:-1]]
+    assert header == ["ID", "Model", "Goal indep.", "Hole", "n", "Full % [95% CI]", "Full % per seed (mean ± sd)",
+                      "Partial / touch % (paper's grades)", "Stop %", "Paper full / partial / touch %",
+                      "Ours: partial / touch / force abort / no contact %", "Failure modes (from traces)",
+                      "Full %, hole random", "Test 1-step loss (mm²)"]  # the README's table, column for column
+    lo, hi = (100 * x for x in report.wilson_interval(26, 40))
+    rlo, rhi = (100 * x for x in report.wilson_interval(2, 40))
+    assert cells["1.2"][2:] == ["no", "fixed", "40", f"**65** [{lo:.0f}, {hi:.0f}]", "70 / 60 (65 ± 7)",
+                                "5 / 30", "10", "55 / 15 / 30", "0 / 20 / 10 / 5", "", f"**5** [{rlo:.0f}, {rhi:.0f}]",
+                                "0.02"]
+    glo, ghi = (100 * x for x in report.wilson_interval(9, 20))
+    assert cells["1.4"][2:7] == ["**yes**", "random", "20", f"**45** [{glo:.0f}, {ghi:.0f}]", ""]  # one seed: no spread
+    assert cells["1.4"][12:] == ["= protocol", ""]
+    csv_row = report.csv_row(rows[0])
+    assert {k: csv_row[k] for k in ("seeds", "full_pct", "full_per_seed", "full_seed_mean", "full_seed_std",
+                                    "paper_grade_partial_pct", "paper_grade_touch_pct", "paper_grade_no_contact_pct",
+                                    "protective_stop_pct", "paper_full_pct", "paper_partial_pct", "paper_touch_pct",
+                                    "random_hole_full_pct", "random_hole_full_ci95_low", "random_hole_full_ci95_high",
+                                    "random_hole_episodes", "test_loss_1step_mean")} == {
+        "seeds": "2", "full_pct": "65.0", "full_per_seed": "70.0 60.0", "full_seed_mean": "65.0",
+        "full_seed_std": "7.1", "paper_grade_partial_pct": "5.0", "paper_grade_touch_pct": "25.0",
+        "paper_grade_no_contact_pct": "5.0", "protective_stop_pct": "10.0", "paper_full_pct": "55",
+        "paper_partial_pct": "15", "paper_touch_pct": "30", "random_hole_full_pct": "5.0",
+        "random_hole_full_ci95_low": f"{rlo:.1f}", "random_hole_full_ci95_high": f"{rhi:.1f}",
+        "random_hole_episodes": "40", "test_loss_1step_mean": "0.0200"}
+    d = rows[0].to_dict()
+    assert d["paper"] == {"full": 55, "partial": 15, "touch": 30} and d["ours"]["seeds"] == 2
+    assert d["ours"]["steps_to_insert_mean"] == pytest.approx((14 * 30 + 12 * 40) / 26)  # the full insertions'
+    assert d["ours"]["peak_force_mean_n"] == pytest.approx((26 * 5.0 + 4 * 51.0 + 10 * 10.0) / 40)
+    assert d["ours"]["peak_force_max_n"] == 51.0
+
+
+def test_the_paired_table_puts_each_answers_numbers_in_its_column() -> None:
+    """A constructed paired answer (a inserts 10 of 10 in both seeds, b 6 of 10): n 20 pairs,
+    a 100 %, b 60 %, +40.0 points, 8 / 0 discordant, McNemar p = 2 / 2^8, supported; each in the
+    column the README's header names. A remedy's answer stays out of the paper's paired section."""
+    from pih.study.questions import Question, Side, answer
+
+    a, b = np.ones(10), np.array([1.0] * 6 + [0.0] * 4)
+    outcomes = lambda nid, protocol: {0: a, 1: a} if nid == "2.4" else {0: b, 1: b}  # noqa: E731
+    ans = answer(Question("horizon", "2.4 vs 1.4", "K = 2 beats K = 1", ((Side("2.4"), Side("1.4")),)), outcomes, 500)
+    remedy = answer(Question("remedy dart", "dart on 1.4", "dart helps", ((Side("2.4"), Side("1.4")),),
+                             scope="remedy"), outcomes, 500)
+    header, rule, line = report.answers_table([ans])
+    assert [c.strip() for c in header.split("|")[1:-1]][4:10] == ["n pairs", "a %", "b %", "Effect [95% CI]",
+                                                                  "a only / b only", "McNemar p"]
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    e = ans.effect
+    assert cells == ["horizon", "2.4 vs 1.4", "K = 2 beats K = 1", "pooled", "20", "100",
+                     "60", f"**+40.0** [{e.low:+.1f}, {e.high:+.1f}]", "8 / 0", "0.0078", "**supported**"]
+    md = report.table_markdown([], [], "t", [], [ans, remedy])
+    assert "| horizon | 2.4 vs 1.4 |" in md and "dart on 1.4" not in md

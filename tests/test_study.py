@@ -102,6 +102,33 @@ def test_remedies_and_conditions_reach_the_study_settings() -> None:
     assert tasks.build_graph(study).keys() != tasks.build_graph(PRESETS["smoke"]).keys()
 
 
+def test_presets_are_the_sizes_the_readme_promises() -> None:
+    """``paper``: 1000 demos (collection seed 0), the frozen ``sim`` encoder, 100 epochs, one
+    training seed, 20 insertions from evaluation seed 1. ``thorough``: ``paper``'s data, encoder and
+    training (the same settings but seeds, insertions and batch; its seed-0 networks are ``paper``'s
+    tasks, key for key) with 3 seeds x 50 insertions and the confounder rows: 322 tasks, 22 networks
+    x 3 seeds + 3 controllers x 3 K x 2 encoders x 3 seeds + 3 x 2 K x 3 1-step selections = 138
+    trainings, (21 + 12 + 1 + 9 x 2 + 6) x 3 + expert + 3 trajectories = 178 evaluations (README).
+    ``smoke``: a handful of demos, 1-2 epochs, 2 insertions, the random encoder; ``quick`` smaller
+    than ``paper`` in all three."""
+    paper, thorough = PRESETS["paper"], PRESETS["thorough"]
+    assert (paper.demos, paper.collect_seed, paper.encoder_weights, paper.epochs, paper.seeds, paper.episodes,
+            paper.eval_seed, paper.confounders) == (1000, 0, "sim", 100, 1, 20, 1, False)
+    assert (thorough.seeds, thorough.episodes, thorough.confounders, thorough.confounder_encoders) == (
+        3, 50, True, ("random", "ssl"))
+    assert dataclasses.replace(thorough, preset="paper", seeds=1, episodes=20, eval_batch=paper.eval_batch,
+                               confounders=False) == paper
+    p, t = tasks.build_graph(paper), tasks.build_graph(thorough)
+    kept = {n: k for n, k in p.keys().items() if p.tasks[n].kind != "eval"}
+    assert len(kept) == 25 and all(t.keys()[n] == k for n, k in kept.items())
+    kinds = [task.kind for task in t.tasks.values()]
+    assert (len(kinds), kinds.count("train"), kinds.count("eval")) == (322, 22 * 3 + 3 * 3 * 2 * 3 + 3 * 2 * 3,
+                                                                        (21 + 12 + 1 + 9 * 2 + 6) * 3 + 1 + 3)
+    smoke, quick = PRESETS["smoke"], PRESETS["quick"]
+    assert smoke.demos <= 10 and smoke.epochs <= 2 and smoke.episodes == 2 and smoke.encoder_weights == "random"
+    assert quick.demos < paper.demos and quick.epochs < paper.epochs and quick.episodes < paper.episodes
+
+
 # ------------------------------------------------------------------ the store and execute()
 FAIL: set[str] = set()
 """Names of tasks the counting kind fails (outside the params, so the key stays the same)."""

@@ -16,7 +16,8 @@ from figure_check import assert_figure
 from pih.cli import main
 from pih.errors import PihError
 from pih.study.presets import resolve
-from pih.study.sweep import SWEEP_NETWORKS, condition_settings, movement, parse_conditions, sweep_questions
+from pih.study.sweep import (SWEEP_NETWORKS, ConditionResult, SweepRun, condition_settings, movement,
+                             parse_conditions, sweep_questions, write_sweep)
 from pih.study.tasks import build_graph
 
 
@@ -124,3 +125,67 @@ def test_the_sweep_table_json_and_figure_agree(sweep: tuple[Path, dict]) -> None
     lo, hi = row["full_ci95"]
     assert f"| 3.7 | x.7 F/T features | " in md and f"{row['percent']['full']:.0f} [{lo:.0f}, {hi:.0f}]" in md
     assert_figure(root / "figures" / "conditions.png", (1320, 418), min_data_pixels=50)
+
+
+def test_the_sweep_questions_pair_each_claims_side_against_its_baseline() -> None:
+    """Side a is the one the paper says is better, b its baseline, at the same K or controller:
+    K = 2 (and 3) against K = 1 for x.1, x.4, x.7; x.4 and x.7 against x.1 at each K; x.4 against
+    x.7 at each K; every claim with sign +1. A swapped side (the verdict's sign) or a dropped pair fails."""
+    qs = {q.label: q for q in sweep_questions()}
+    pairs = {label: [(a.network_id, b.network_id) for a, b in q.pairs] for label, q in qs.items()}
+    assert pairs == {
+        "K = 2 vs K = 1, x.1, x.4, x.7": [("2.1", "1.1"), ("2.4", "1.4"), ("2.7", "1.7")],
+        "K = 3 vs K = 1, x.1, x.4, x.7": [("3.1", "1.1"), ("3.4", "1.4"), ("3.7", "1.7")],
+        "vision + FT (x.4, x.7) vs vision only (x.1), K = 1, 2, 3": [("1.4", "1.1"), ("1.7", "1.1"), ("2.4", "2.1"),
+                                                                     ("2.7", "2.1"), ("3.4", "3.1"), ("3.7", "3.1")],
+        "raw F/T (x.4) vs F/T features (x.7), K = 1, 2, 3": [("1.4", "1.7"), ("2.4", "2.7"), ("3.4", "3.7")],
+    }
+    assert all(q.sign == 1 and q.scope == "pooled" for q in qs.values())
+
+
+def _condition(name: str, full: dict[str, int]) -> ConditionResult:
+    """A constructed condition: network ID -> 1 (every insertion full) or 0 (none), 2 seeds x 20."""
+    from pih.envs.outcomes import OUTCOMES
+    from pih.study.questions import answers
+    from pih.study.report import Pooled
+
+    rows = {nid: Pooled({o: 0 for o in OUTCOMES} | {"full": 40 * v, "touch": 40 * (1 - v)}, 40, (100.0 * v,) * 2)
+            for nid, v in full.items()}
+    outcomes = lambda nid, protocol: {s: np.full(20, float(full[nid])) for s in (0, 1)}  # noqa: E731
+    return ConditionResult(name, condition_settings("smoke", name, seeds=2, episodes=20), rows,
+                           answers(outcomes, sweep_questions(), resamples=200))
+
+
+def test_the_sweep_files_say_how_each_verdict_moved_against_the_first_condition(tmp_path: Path) -> None:
+    """Three constructed conditions with verdicts fixed by construction: under ``ideal`` only K = 1
+    inserts (horizon contradicted, -100 points; F/T undecided), under ``noise`` everything inserts
+    (all undecided), under ``tilt`` every K = 1 and every F/T network inserts, vision alone at K = 2
+    and 3 does not (horizon -33.3, contradicted; F/T +66.7, supported). Each move is against
+    ``ideal``, not the condition before it: tilt's horizon verdict holds, its F/T verdict appears;
+    ideal's own is against itself."""
+    from pih.study.report import wilson_interval
+
+    ids = (*SWEEP_NETWORKS, "expert")
+    ideal = _condition("ideal", {n: int(n.startswith("1.") or n == "expert") for n in ids})
+    noise = _condition("noise", {n: 1 for n in ids})
+    tilt = _condition("tilt", {n: int(n.startswith("1.") or n == "expert" or not n.endswith(".1")) for n in ids})
+    doc = write_sweep(tmp_path, "smoke", [ideal, noise, tilt])
+    assert json.loads((tmp_path / "sweep.json").read_text())["questions"] == doc["questions"]
+    by = {q["label"]: [(d["condition"], d["verdict"], d["move"]) for d in q["by_condition"]] for q in doc["questions"]}
+    k2, ft = "K = 2 vs K = 1, x.1, x.4, x.7", "vision + FT (x.4, x.7) vs vision only (x.1), K = 1, 2, 3"
+    assert by[k2] == [("ideal", "contradicted", "holds"), ("noise", "undecided", "vanishes"),
+                      ("tilt", "contradicted", "holds")]
+    assert by[ft] == [("ideal", "undecided", "undecided in both"), ("noise", "undecided", "undecided in both"),
+                      ("tilt", "supported", "appears")]
+    md = (tmp_path / "sweep.md").read_text()
+    assert md.startswith("# Findings under conditions (smoke: 2 training seeds x 20 insertions, hole random")
+    (lo, hi), (nlo, nhi) = ((100 * x for x in wilson_interval(k, 40)) for k in (40, 0))
+    full, none = f"100 [{lo:.0f}, {hi:.0f}]", f"0 [{nlo:.0f}, {nhi:.0f}]"
+    assert f"| 2.4 | x.4 raw F/T | {none} | {full} | {full} |" in md
+    assert f"| 2.1 | x.1 vision only | {none} | {full} | {none} |" in md
+    cells = {label: next(x for x in md.splitlines() if x.startswith(f"| {label} |")).split(" | ")[2:] for label in by}
+    assert cells[k2] == ["-100.0 [-100.0, -100.0] **contradicted**", "+0.0 [+0.0, +0.0] **undecided**, vanishes",
+                         "-33.3 [-33.3, -33.3] **contradicted**, holds |"]
+    assert cells[ft][2] == "+66.7 [+66.7, +66.7] **supported**, appears |"
+    line = SweepRun(tmp_path, (ideal, noise, tilt), 60.0).line()  # the nine controllers pooled, not the expert
+    assert line.startswith("sweep of 3 conditions (ideal 33 %, noise 100 %, tilt 78 % full, goal-independent")
