@@ -155,6 +155,18 @@ def test_metadata_names_the_controller_its_environment_and_origin(trained: dict,
     assert loaded["eef"][1].goal_independent is False
 
 
+def test_metadata_records_the_checkpoint_its_encoder_and_its_train_config(trained: dict, loaded: dict) -> None:
+    """The file's provenance names the run folder it came from, the image encoder's weights (the
+    frozen encoder file's hash) and the resolved train config, as the run's config.json has them
+    (catches the encoder record left out)."""
+    for name in ("resnet+ft-feat", "resnet+ee+ft"):
+        policy, onnx_policy = loaded[name]
+        provenance = onnx_policy.metadata["provenance"]
+        assert provenance["checkpoint"] == str(trained["runs"][name])
+        assert provenance["encoder"] == policy.config["encoder"] and provenance["encoder"]["sha256"]
+        assert provenance["train_config"] == policy.config["train_config"]
+
+
 def test_dynamic_batch_gives_the_same_rows(trained: dict, recorded: dict) -> None:
     from pih.export import OnnxPolicy
 
@@ -215,6 +227,47 @@ def test_export_keeps_an_existing_file_without_force(trained: dict, tmp_path: Pa
     code, _ = run_cli(argv + ["--force"], capsys)
     assert code == 0 and out.read_bytes()[:8] != b"keep me"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]  # no temporary file left
+
+
+def _shifted(model_bytes: bytes, shift: float) -> bytes:
+    """The serialised exported graph with ``shift`` metres added to every action (metadata kept)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.load_from_string(model_bytes)
+    graph = model.graph
+    name = graph.output[0].name
+    graph.initializer.append(numpy_helper.from_array(np.full(3, shift, np.float32), "shifted/value"))
+    for node in graph.node:
+        node.output[:] = [o + "/raw" if o == name else o for o in node.output]
+    graph.node.append(helper.make_node("Add", [name + "/raw", "shifted/value"], [name], name="shifted/Add"))
+    return model.SerializeToString()
+
+
+def test_export_refuses_a_graph_that_disagrees_with_pytorch_beyond_the_tolerance(
+        trained: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A graph whose actions are 0.1 mm off the checkpoint's (ten times the stated 1e-5 m) is not
+    written, nor is a temporary file left (catches the parity check dropped or loosened)."""
+    import pih.export as export_mod
+
+    real = export_mod.onnx_bytes
+    monkeypatch.setattr(export_mod, "onnx_bytes", lambda policy, opset=export_mod.OPSET:
+                        _shifted(real(policy, opset), 10 * TOLERANCE))
+    with pytest.raises(RuntimeError, match="exported graph disagrees with PyTorch"):
+        export_mod.export(trained["runs"]["eef"], tmp_path / "eef.onnx")
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_parity_check_takes_the_largest_difference_of_either_sign() -> None:
+    """The export's ONNX-against-PyTorch difference is the largest absolute one over every row and
+    axis: a 1 mm lag on one axis of one row counts as much as a 1 mm lead (catches a signed max)."""
+    from pih.export import max_abs_diff
+
+    reference = np.zeros((4, 3))
+    candidate = np.full((4, 3), 0.0002)
+    candidate[2, 1] = -0.001
+    assert max_abs_diff(_Fixed(reference), _Fixed(candidate), {}) == pytest.approx(0.001)
+    assert max_abs_diff(_Fixed(candidate), _Fixed(reference), {}) == pytest.approx(0.001)
 
 
 def test_onnx_policy_refuses_files_that_are_not_pih_onnx_policies(tmp_path: Path) -> None:

@@ -415,3 +415,187 @@ def test_cli_computes_features_on_every_core_and_trains_on_one(demos: Path, tmp_
     finally:
         torch.set_num_threads(saved)
     assert seen == {"features": feature_threads, "train": 1}
+
+
+EARLY_STOP = dict(controller="eef", lr=0.3, lr_min_ratio=1.0, epochs=12, patience=1)
+"""A constant, too large learning rate: the EEf's valid loss soon fails to improve for an epoch,
+so the run stops early and its best epoch is not its last."""
+
+
+def _metrics(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _one_step_loss(policy: Policy, split) -> float:
+    """Mean 1-step loss (mm^2) of a loaded policy on a split read from the file, by hand."""
+    actions = policy.select_actions({k: split[k] for k in policy.spec.keys}).astype(np.float64)
+    return float(np.mean(np.sum(((actions - split["actions"]) * 1000.0) ** 2, axis=1)))
+
+
+def test_early_stopping_keeps_the_best_valid_epoch_and_stops_patience_epochs_after_it(demos: Path,
+                                                                                      tmp_path: Path) -> None:
+    """The saved weights are the best valid epoch's, not the last epoch's (catches a final module
+    left at the last weights), and the run stops exactly ``patience`` epochs after that epoch
+    (catches ``>`` for ``>=`` in the stopping rule)."""
+    run = train(_cfg(demos, tmp_path / "run", **EARLY_STOP), progress=False)
+    summary = json.loads((run / "summary.json").read_text())
+    scores = [float(r["valid_loss"]) for r in _metrics(run)]
+    best = 1 + int(np.argmin(scores))
+    assert summary["best_epoch"] == best < len(scores) == summary["epochs_run"], "the best epoch is not the last"
+    assert summary["epochs_run"] == best + EARLY_STOP["patience"] < EARLY_STOP["epochs"]
+    assert summary["stopped_early"] is True
+    valid = load_split(demos, "valid", ["ee", "actions"])
+    saved = _one_step_loss(Policy.load(run), valid)
+    assert saved == pytest.approx(min(scores), rel=1e-4) and saved == pytest.approx(summary["valid_loss"], rel=1e-4)
+    assert scores[-1] > min(scores) * 1.01, "the last epoch's weights would give another valid loss"
+
+
+def test_a_run_resumed_after_its_best_epoch_keeps_that_epochs_weights(demos: Path, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Killed one epoch after its best epoch, a run's state holds two sets of weights: the resumed
+    run must finish with the best ones it saved, as the uninterrupted run does (catches a resume
+    that takes the last epoch's weights for the best)."""
+    cfg = _cfg(demos, tmp_path / "full", **EARLY_STOP)
+    full = train(cfg, progress=False)
+    want = json.loads((full / "summary.json").read_text())
+    assert want["best_epoch"] < want["epochs_run"]
+    checkpoint, done = train_mod._checkpoint_epoch, []
+
+    def interrupt_after_the_best_epoch_and_one_more(*args):
+        checkpoint(*args)
+        done.append(1)
+        if len(done) == want["best_epoch"] + 1:
+            raise KeyboardInterrupt("one epoch after the best")
+
+    monkeypatch.setattr(train_mod, "_checkpoint_epoch", interrupt_after_the_best_epoch_and_one_more)
+    cut = dataclasses.replace(cfg, out=tmp_path / "cut")
+    with pytest.raises(KeyboardInterrupt):
+        train(cut, progress=False)
+    monkeypatch.setattr(train_mod, "_checkpoint_epoch", checkpoint)
+    resumed = train(dataclasses.replace(cut, resume=True), progress=False)
+    a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    got = json.loads((resumed / "summary.json").read_text())
+    timeless = lambda summary: {k: v for k, v in summary.items() if k != "train_seconds"}  # noqa: E731
+    assert timeless(got) == timeless(want)
+
+
+def test_the_learning_rate_decays_on_a_cosine_from_lr_to_its_minimum(eef: Path) -> None:
+    """metrics.csv records the rate each epoch trained with: ``lr`` at epoch 1, ``lr * lr_min_ratio``
+    at the last, the cosine between, computed here by hand (catches an epoch off by one); a run
+    that used all its epochs did not stop early."""
+    cfg = TrainConfig(data=Path("unused"), controller="eef", out=Path("unused"), **{**FAST, "epochs": 20})
+    rows = _metrics(eef)
+    assert [int(r["epoch"]) for r in rows] == list(range(1, 21))
+    want = [cfg.lr * (cfg.lr_min_ratio + (1 - cfg.lr_min_ratio) * (1 + np.cos(np.pi * (e - 1) / 19)) / 2)
+            for e in range(1, 21)]
+    assert [float(r["lr"]) for r in rows] == pytest.approx(want, rel=1e-5)
+    assert float(rows[0]["lr"]) == cfg.lr
+    assert float(rows[-1]["lr"]) == pytest.approx(cfg.lr * cfg.lr_min_ratio, rel=1e-9)
+    summary = json.loads((eef / "summary.json").read_text())
+    assert summary["epochs_run"] == 20 and summary["stopped_early"] is False
+
+
+def test_the_normalisation_inside_the_checkpoint_comes_from_the_train_split(demos: Path, eef: Path) -> None:
+    """The saved normaliser of each input and of the action is the train split's per-axis mean
+    and population std (computed here with numpy), not another split's."""
+    norms = Policy.load(eef).module.net.norms
+    train_split, valid_split = (load_split(demos, s, ["ee", "actions"]) for s in ("train", "valid"))
+    for key, column in (("ee", "ee"), ("action", "actions")):
+        for stat, fn in (("mean", np.mean), ("std", np.std)):
+            want = fn(train_split[column].astype(np.float64), axis=0)
+            np.testing.assert_allclose(getattr(norms[key], stat).numpy(), want, rtol=1e-6, atol=0)
+            other = fn(valid_split[column].astype(np.float64), axis=0)
+            assert not np.allclose(want, other, rtol=1e-3, atol=0), "the splits' statistics differ"
+
+
+def test_the_training_loss_is_the_mean_over_every_sample_with_a_partial_last_batch(demos: Path) -> None:
+    """``train_epoch`` returns the epoch's mean per-sample loss: with a learning rate of 0 (weights
+    unchanged) and 25 rows in batches of 8 (the last batch one row), it is the split's loss
+    (catches batch means averaged with equal weight, or the partial batch dropped)."""
+    from pih.policies.controllers import build_net
+    from pih.policies.registry import get_controller
+
+    split = load_split(demos, "train", ["ee", "actions"])
+    rows = slice(0, 25)
+    data = train_mod.SplitTensors(None, None, torch.from_numpy(split["ee"][rows]),
+                                  torch.from_numpy(split["actions"][rows]), *windows(torch.tensor([25]), 1))
+    net = build_net(get_controller("eef"), seed=0)
+    net.fit_normalizers({"ee": data.ee, "action": data.actions})
+    cfg = TrainConfig(data=demos, controller="eef", out=Path("unused"), batch_size=8)
+    got = train_mod.train_epoch(net, torch.optim.SGD(net.parameters(), lr=0.0), data, cfg, None,
+                                torch.Generator().manual_seed(0))
+    assert got == pytest.approx(train_mod.evaluate(net, data, 1, None), rel=1e-6)
+
+
+def test_resume_with_other_demonstrations_is_refused(demos: Path, tmp_path: Path) -> None:
+    """A run started on one file does not continue on another whose content differs, whatever its
+    path (catches the dataset fingerprint left out of the resume check)."""
+    run = train(_cfg(demos, tmp_path / "run", "eef", epochs=1), progress=False)
+    other = tmp_path / "other.hdf5"
+    shutil.copyfile(demos, other)
+    with h5py.File(other, "r+") as f:
+        first = sorted(f["data"])[0]
+        f["data"][first]["actions"][0, 0] += 1e-4
+    config = (run / "config.json").read_text()
+    with pytest.raises(PihError, match=r"other settings \(fingerprint\)"):
+        train(_cfg(other, run, "eef", epochs=1, resume=True), progress=False)
+    assert (run / "config.json").read_text() == config
+
+
+def test_every_training_flag_reaches_the_config(tmp_path: Path) -> None:
+    """Each ``pih train`` flag given a value other than its default arrives in the TrainConfig
+    (catches a flag missing from the ones passed on)."""
+    from pih.cli import build_parser
+    from pih.commands.train import config_from_args
+
+    base = ["train", "--data", str(tmp_path / "d.hdf5"), "--out", str(tmp_path / "r")]
+    given = [
+        {"--controller": ("resnet+ft", "controller", "resnet+ft"), "--horizon": ("2", "horizon", 2),
+         "--seed": ("7", "seed", 7), "--encoder-weights": ("random", "encoder_weights", "random"),
+         "--eef": (str(tmp_path / "eef"), "eef", tmp_path / "eef"), "--epochs": ("5", "epochs", 5),
+         "--batch-size": ("16", "batch_size", 16), "--lr": ("0.005", "lr", 0.005),
+         "--patience": ("3", "patience", 3), "--select": ("one_step", "select", "one_step"),
+         "--input-conditioning": ("clip", "input_conditioning", "clip"),
+         "--encoder-store": (str(tmp_path / "store"), "encoder_store", tmp_path / "store")},
+        {"--augment": ("shift", "augment", "shift"), "--augment-copies": ("2", "augment_copies", 2),
+         "--augment-pad": ("6", "augment_pad", 6), "--chunk": ("4", "chunk", 4),
+         "--chunk-exec": ("receding", "chunk_exec", "receding")},
+        {"--chunk": ("2", "chunk", 2), "--chunk-decay": ("0.5", "chunk_decay", 0.5)},
+    ]
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for flags in given:
+        argv = [*base, *(x for flag, (value, _, _) in flags.items() for x in (flag, value))]
+        cfg = config_from_args(build_parser().parse_args(argv))
+        for flag, (_, name, value) in flags.items():
+            assert getattr(cfg, name) == value, flag
+            assert value != defaults[name], f"{flag}: a default proves nothing"
+    for flag, name in (("--finetune", "finetune"), ("--resume", "resume"), ("--force", "force")):
+        assert getattr(config_from_args(build_parser().parse_args([*base, flag])), name) is True
+
+
+def test_the_seed_orders_the_batches_too(demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the initial weights made the same (every network built from seed 0), two seeds still
+    train other weights: the seed also draws the shuffling (catches a shuffle from a fixed seed)."""
+    build = train_mod.build_net
+    monkeypatch.setattr(train_mod, "build_net", lambda spec, seed, *args: build(spec, 0, *args))
+    a, b = (_weights(train(_cfg(demos, tmp_path / str(seed), "eef", epochs=1, seed=seed), progress=False))
+            for seed in (0, 1))
+    assert not torch.equal(a["net.head.0.weight"], b["net.head.0.weight"])
+
+
+@pytest.mark.parametrize("setting, refused, accepted, message", [
+    ("epochs", 0, 1, "epochs must be >= 1"), ("batch_size", 0, 1, "batch size must be >= 1"),
+    ("lr", 0.0, 1e-9, "learning rate must be > 0"), ("lr_min_ratio", 0.0, 1e-9, r"lr_min_ratio must be in \(0, 1\]"),
+    ("lr_min_ratio", 1.01, 1.0, r"lr_min_ratio must be in \(0, 1\]"),
+    ("weight_decay", -1e-9, 0.0, "weight decay must be >= 0"), ("patience", 0, 1, "patience must be >= 1"),
+    ("hidden", 0, 1, "hidden width must be >= 1")])
+def test_each_training_setting_is_checked_at_its_edge(setting: str, refused: float, accepted: float,
+                                                      message: str) -> None:
+    """The first value outside a setting's range is refused with its reason, the last inside it is
+    kept (catches a bound moved by one, e.g. patience 0 allowed or lr_min_ratio 1 refused)."""
+    base = dict(data=Path("d.hdf5"), controller="eef", out=Path("run"))
+    with pytest.raises(PihError, match=f"invalid training setting: {message}"):
+        TrainConfig(**base, **{setting: refused})
+    assert getattr(TrainConfig(**base, **{setting: accepted}), setting) == accepted
