@@ -211,6 +211,33 @@ def test_cli_pretrains_a_randomised_conditions_own_encoder(fresh_cache, capsys):
     assert pt.read_sidecar(printed)["env_config"]["domain_randomization"] is True
 
 
+class _Rendered(Exception):
+    """Raised by the recording renderer below once it has seen what it was asked to render."""
+
+
+@pytest.mark.parametrize("via", ["cli", "library"])
+def test_a_condition_that_keeps_the_look_pretrains_on_the_ideal_images(via, fresh_cache, monkeypatch):
+    """``--conditions tilt`` (a tilted peg, the look kept) shares the ideal encoder's key and file,
+    so it must render the ideal images too: rendered with the peg tilted, they were cached where
+    every ideal ``--encoder-weights sim`` run would then find them."""
+    from pih.envs.conditions import env_config_for
+
+    seen = []
+
+    def recording(poses, env_config, progress):
+        seen.append(env_config)
+        raise _Rendered
+
+    monkeypatch.setattr(pt, "render_isolated", recording)
+    with pytest.raises(_Rendered):
+        if via == "cli":
+            main(["pretrain", "--images", "64", "--epochs", "1", "--conditions", "tilt"])
+        else:
+            pt.ensure_sim_encoder(0, progress=False, config=TINY, env_config=env_config_for("tilt"))
+    assert env_config_for("tilt").scene != EnvConfig().scene  # the case: tilt changes the scene
+    assert seen == [EnvConfig()]
+
+
 def test_config_rejects_impossible_settings():
     with pytest.raises(PihError, match="batch_size"):
         pt.PretrainConfig(images=8, batch_size=16)

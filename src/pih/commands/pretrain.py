@@ -75,12 +75,13 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args, chosen)
     where: dict[str, Any] = {}
     if args.conditions is not None:
-        from pih.envs.conditions import env_config_for
+        from pih.envs.conditions import get_conditions, pretext_env_config
         from pih.errors import PihError
 
         if args.objective != "sim":
             raise PihError("--conditions is for --objective sim (the ssl encoder is pre-trained on ideal images)")
-        where["env_config"] = env_config_for(args.conditions)
+        get_conditions(args.conditions)  # an unknown name is one line naming the valid ones
+        where["env_config"] = pretext_env_config(args.conditions)
     cached = not args.force and is_cached(chosen.encoder_path(args.seed, config, **where))
     path = chosen.ensure(args.seed, progress=True, config=config, force=args.force, **where)
     if cached:

@@ -208,11 +208,15 @@ def ensure_sim_encoder(seed: int = 0, progress: bool = True, config: PretrainCon
     With ``progress``, tqdm bars for rendering and training and a one-line summary go to stderr.
     ``env_config``: the environment the pretext images are rendered in (default today's ideal
     one); under domain randomisation each image has its own drawn look, so the encoder is
-    pre-trained on the images a study under that condition sees.
+    pre-trained on the images a study under that condition sees. An env config that does not
+    randomise the look renders the ideal images: the cache key holds the env config only under
+    randomisation, so any other images (a tilted peg's) would be cached as the ideal encoder.
     """
     config = config or PretrainConfig()
     if int(seed) != seed or seed < 0:
         raise PihError(f"invalid pretrain setting: seed must be a non-negative integer, got {seed}")
+    if not renders_randomised(env_config):
+        env_config = None
     return build_cached(encoder_path(seed, config, env_config), cache_key(config, seed, env_config),
                         lambda: pretrain(seed, config, progress, env_config), force, summary_line if progress else None)
 
