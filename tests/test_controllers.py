@@ -234,3 +234,51 @@ def test_sim_weights_come_from_the_project_pretraining(tmp_path: Path, monkeypat
     weights = encoders.resolve_encoder_weights("sim", progress=False)
     assert calls == [(0, None)] and weights.path == path and weights.weights_id.startswith("sim-")
     assert torch.equal(weights.build().trunk.conv1.weight, encoders.random_encoder(9).trunk.conv1.weight)
+
+
+def test_imagenet_weights_are_looked_up_where_torchvision_downloads_them(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """torchvision's download of IMAGENET1K_V1 lands in ``<torch hub dir>/checkpoints/resnet18-f37072fd.pth``
+    (``torch.hub.load_state_dict_from_url``); ``imagenet`` reads that very file, also when it holds a
+    ``{"state_dict": ...}`` checkpoint (catches another folder, and the wrapper not unpacked)."""
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
+    assert encoders.imagenet_cache_path() == tmp_path / "hub" / "checkpoints" / "resnet18-f37072fd.pth"
+    source = encoders.random_encoder(6).trunk  # torchvision's layout (tests/test_resnet.py)
+    target = tmp_path / "hub" / "checkpoints" / "resnet18-f37072fd.pth"
+    target.parent.mkdir(parents=True)
+    torch.save({"state_dict": source.state_dict()}, target)
+    assert torch.equal(encoders.resolve_encoder_weights("imagenet").build().trunk.layer4[1].bn2.running_var,
+                       source.layer4[1].bn2.running_var)
+
+
+class _RunsCode:
+    """A pickled object whose unpickling creates ``path`` (what a weights file must never do)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def test_a_weights_file_that_misses_a_tensor_holds_other_values_or_runs_code_is_refused(tmp_path: Path) -> None:
+    """Every trunk weight must come from the file (a missing one would stay uninitialised memory:
+    catches a non-strict load), a ``.pth`` of anything but tensors is refused, and loading never
+    runs pickled code (catches ``weights_only=False``)."""
+    from safetensors.torch import save_file
+
+    state = {k: v.clone() for k, v in encoders.random_encoder(3).trunk.state_dict().items()}
+    missing = tmp_path / "missing.safetensors"
+    save_file({k: v for k, v in state.items() if k != "layer4.1.bn2.running_var"}, str(missing))
+    with pytest.raises(PihError, match="do not fit torchvision's resnet18"):
+        encoders.resolve_encoder_weights(str(missing)).build()
+    other = tmp_path / "other.pth"
+    torch.save({**state, "epoch": 3}, other)
+    with pytest.raises(PihError, match="not a state_dict of tensors"):
+        encoders.resolve_encoder_weights(str(other)).build()
+    marker = tmp_path / "code-ran"
+    code = tmp_path / "code.pth"
+    torch.save({**state, "extra": _RunsCode(marker)}, code)
+    with pytest.raises(PihError, match="cannot read encoder weights"):
+        encoders.resolve_encoder_weights(str(code)).build()
+    assert not marker.exists(), "unpickling the file ran its code"

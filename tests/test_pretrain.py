@@ -254,3 +254,151 @@ def test_cli_prints_the_weights_path_then_reports_the_cache_hit(fresh_cache, cap
     assert main(["pretrain", "--images", "64", "--epochs", "1", "--seed", "3"]) == 0
     second = capsys.readouterr()
     assert second.out.strip() == str(path) and second.err.startswith("cached sim encoder:")
+
+
+def test_pose_kinds_follow_their_fractions_and_fill_their_ranges():
+    """Each kind of pose is drawn as often as its fraction says and over its whole range: near-hole
+    poses within ``near_hole_half`` (catches them spread over the offset square, or the surface and
+    near fractions swapped), inside poses down to the hole's floor and free-air poses up to
+    ``max_height`` (catches a depth or height range cut short)."""
+    env, config, n = EnvConfig(), pt.PretrainConfig(), 8000
+    _, offset = pt.sample_poses(np.random.default_rng(1), n, config, env)
+    near = (offset[:, 2] == 0) & np.all(np.abs(offset[:, :2]) <= config.near_hole_half, axis=1)
+    # a surface pose lands in the near square with the squares' area ratio
+    area_ratio = (config.near_hole_half / config.peg_offset_half) ** 2
+    expected_near = config.near_fraction + config.surface_fraction * area_ratio
+    assert abs(near.mean() - expected_near) < 0.02, near.mean()
+    depth, height = -offset[offset[:, 2] < 0, 2], offset[offset[:, 2] > 0, 2]
+    full_depth, top = env.scene.hole_depth, config.max_height
+    assert depth.max() > 0.95 * full_depth and abs(depth.mean() - full_depth / 2) < 0.1 * full_depth
+    assert height.max() > 0.95 * top and abs(height.mean() - top / 2) < 0.05 * top
+
+
+class _PosesSeen(Exception):
+    pass
+
+
+def _poses_reaching_the_renderer(monkeypatch, seed: int) -> dict:
+    """The (hole_xy, offset) sets :func:`pt.render_datasets` hands to the renderer (stopped there)."""
+    seen = {}
+
+    def stop(poses, env_config, progress):
+        seen.update(poses)
+        raise _PosesSeen
+
+    monkeypatch.setattr(pt, "render_isolated", stop)
+    with pytest.raises(_PosesSeen):
+        pt.render_datasets(seed, TINY, EnvConfig(), progress=False)
+    return seen
+
+
+def test_held_out_poses_are_a_separate_stream_of_the_seed(monkeypatch):
+    """The held-out images are never drawn from the training stream (catches both sets sampled
+    from the same generator: the held-out holes would repeat the first training holes) and the
+    poses are the seed's (the same seed draws them again)."""
+    poses = _poses_reaching_the_renderer(monkeypatch, 0)
+    (train_hole, train_offset), (held_hole, held_offset) = poses["train"], poses["held-out"]
+    assert len(train_hole) == TINY.images and len(held_hole) == TINY.heldout_images
+    assert not np.isin(held_hole, train_hole).any() and not np.isin(held_offset[:, :2], train_offset[:, :2]).any()
+    again = _poses_reaching_the_renderer(monkeypatch, 0)
+    assert all(np.array_equal(a, b) for k in poses for a, b in zip(poses[k], again[k]))
+
+
+def test_held_out_images_under_randomisation_never_share_a_training_look():
+    """Under ``visual`` the held-out set's looks start at ``HELDOUT_LOOKS``, the training set's at
+    0: the same pose in both sets renders with another look (catches both sets starting at 0)."""
+    from pih.envs.conditions import env_config_for
+
+    pose = (np.asarray([EnvConfig().scene.train_hole_xy]), np.asarray([[0.004, -0.003, 0.01]]))
+    out = pt.render_isolated({"train": pose, "held-out": pose}, env_config_for("visual"), progress=False)
+    (train, train_target), (held, held_target) = out["train"], out["held-out"]
+    np.testing.assert_array_equal(train_target, held_target)
+    assert np.abs(train[0].astype(int) - held[0]).mean() > 5.0  # a look apart; the same look is < 4 (pixel noise)
+
+
+def test_a_pose_is_rendered_where_it_says():
+    """The target is ``hole_position - ee`` of the pose placed, the negated tip offset (catches an
+    offset component dropped), and the image follows the pose (catches the camera rendering the
+    reset state: two heights over one point would look the same)."""
+    hole = np.tile(np.asarray(EnvConfig().scene.train_hole_xy), (3, 1))
+    offset = np.array([[0.004, -0.003, 0.005], [0.004, -0.003, 0.02], [0.0, 0.0, -0.004]])
+    images, targets = pt.render_poses(hole, offset, EnvConfig(), False, "poses")
+    np.testing.assert_allclose(targets, -offset, atol=1e-6)
+    assert np.abs(images[0].astype(int) - images[1]).mean() > 2.0
+
+
+def test_images_are_normalised_as_the_encoder_normalises_them():
+    """Pre-training feeds the trunk exactly what :class:`ImageEncoder` feeds it downstream
+    (catches pretrain's ImageNet mean or std drifting from the encoder's)."""
+    from pih.policies.encoders import random_encoder
+
+    encoder = random_encoder(0)
+    images = torch.randint(0, 256, (2, 60, 60, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        torch.testing.assert_close(encoder.trunk(pt.normalise_images(images)), encoder(images), rtol=0, atol=1e-6)
+
+
+def test_heldout_metrics_on_a_case_worked_by_hand():
+    """Standardised MSE per axis, per-axis RMSE and mean Euclidean error in mm, and the same for
+    predicting the training mean (catches a wrong unit, a per-component error, a pooled std)."""
+    target = np.zeros((2, 3))
+    pred = np.array([[0.003, 0.004, 0.0], [0.0, 0.0, 0.0]])
+    mean, std = np.array([0.0, 0.0, 0.002]), np.array([0.001, 0.002, 0.004])
+    got = pt.heldout_metrics(pred, target, mean, std)
+    assert got["loss"] == pytest.approx((9 + 4) / 6)
+    assert got["rmse_mm"] == pytest.approx([3 / math.sqrt(2), 4 / math.sqrt(2), 0.0])
+    assert got["mean_error_mm"] == pytest.approx(2.5)
+    assert got["baseline_loss"] == pytest.approx(2 * 0.25 / 6) and got["baseline_mean_error_mm"] == pytest.approx(2.0)
+    assert got["baseline_rmse_mm"] == pytest.approx([0.0, 0.0, 2.0])
+
+
+def test_targets_are_standardised_with_the_training_split_and_held_out_is_predicted_in_eval_mode():
+    """``fit`` standardises with the training targets' mean and std, never the held-out ones, and
+    ``predict`` runs the network in eval mode without touching its batch-norm statistics."""
+    rng = np.random.default_rng(0)
+    config = pt.PretrainConfig(images=16, heldout_images=8, epochs=1, batch_size=16)
+    train = rng.integers(0, 256, (16, 60, 60, 3), dtype=np.uint8), rng.normal(0.0, 0.01, (16, 3)).astype(np.float32)
+    heldout = rng.integers(0, 256, (8, 60, 60, 3), dtype=np.uint8), rng.normal(0.05, 0.03, (8, 3)).astype(np.float32)
+    _, _, metrics = pt.fit(0, config, train, heldout, progress=False)
+    np.testing.assert_allclose(metrics["target_mean_m"], train[1].mean(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(metrics["target_std_m"], train[1].std(axis=0), rtol=1e-3)
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = pt.make_model().train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    images = torch.from_numpy(heldout[0])
+    got = pt.predict(model, images, batch_size=4)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items()), "batch-norm statistics changed"
+    with torch.no_grad():
+        torch.testing.assert_close(got, model.eval()(pt.normalise_images(images)))
+
+
+def test_learning_rate_warms_up_linearly_then_decays_to_zero():
+    """The documented schedule: a linear warm-up over ``warmup_fraction`` of the steps reaching the
+    peak, then a cosine to zero at the last step (catches a first step at lr 0 or a wrong decay)."""
+    factor = pt._lr_lambda(100, 0.05)
+    assert [factor(s) for s in range(5)] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
+    assert factor(5) == pytest.approx(1.0)
+    assert factor(5 + 47) == pytest.approx(0.5 * (1 + math.cos(math.pi * 47 / 95)))
+    decay = [factor(s) for s in range(5, 101)]
+    assert all(a > b for a, b in zip(decay, decay[1:])) and decay[-1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_force_rebuilds_and_weights_without_their_record_are_not_a_hit(tmp_path):
+    """``build_cached`` builds once, a hit builds nothing, ``force`` builds again and overwrites,
+    and a weights file whose sidecar is gone is built again (both files make the cache)."""
+    builds = []
+
+    def build():
+        builds.append(1)
+        return {"build": len(builds)}, {"w": torch.full((3,), float(len(builds)))}
+
+    path = tmp_path / "enc.safetensors"
+    for force in (False, False, True):
+        assert pt.build_cached(path, "k", build, force, None) == path
+    assert len(builds) == 2 and torch.equal(load_file(path)["w"], torch.full((3,), 2.0))
+    assert pt.read_sidecar(path) == {"build": 2, "weights_file": path.name, "key": "k"}
+    path.with_suffix(".json").unlink()
+    pt.build_cached(path, "k", build, False, None)
+    assert len(builds) == 3 and pt.is_cached(path)

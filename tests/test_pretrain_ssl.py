@@ -242,3 +242,18 @@ def test_bad_objective_or_setting_is_one_line_and_exit_2(argv, capsys, fresh_cac
     err = captured.err.strip()
     assert err.startswith("pih pretrain: error: ") and "\n" not in err and captured.out == ""
     assert ("use one of sim, ssl" in err) if "ssl" not in argv else ("invalid pretrain setting" in err)
+
+
+def test_probe_is_fit_on_training_images_and_scored_on_held_out_ones(tiny_weights, tiny_data):
+    """The sidecar's probe fits on the first ``probe_images`` training images and scores on the
+    held-out ones; its ``random`` row is the ``--encoder-weights random`` encoder (catches scoring
+    on the training images, fitting on the held-out ones, or another random seed)."""
+    (images, targets), (held_images, held_targets) = tiny_data["train"], tiny_data["held-out"]
+    probe = ps.read_sidecar(tiny_weights)["probe"]
+    fit = targets[:TINY.probe_images].astype(np.float64)
+    mean, std = fit.mean(axis=0), fit.std(axis=0) + 1e-6
+    assert probe["ssl"]["baseline_loss"] == pytest.approx(np.mean(((held_targets - mean) / std) ** 2), rel=1e-9)
+    random = encoders.resolve_encoder_weights("random").build()
+    expected = ps.linear_probe(ps.features(random, images[:TINY.probe_images]), fit, ps.features(random, held_images),
+                               held_targets, TINY.probe_ridge)
+    assert probe["random"]["loss"] == pytest.approx(expected["loss"], rel=1e-6)
