@@ -199,6 +199,33 @@ def test_two_policies_records_pair_episode_by_episode_per_training_seed(tmp_path
     assert printed.strip().splitlines()[-1].startswith("compare: B - A")
 
 
+def test_each_side_is_reported_under_its_own_label(tmp_path: Path) -> None:
+    """A inserts 8 of 10 (two touches), B 6 (four force aborts), 5 of them shared: the line, the
+    Markdown and the JSON give A 80 % and B 60 %, B only 1 and A only 3, and each side's own outcome
+    row, whatever order a file lists its episodes in (a report that swaps A and B anywhere, or pairs
+    by file order, fails); a comma list with a study folder in it is no evaluation side."""
+    from pih.envs.outcomes import OUTCOMES
+    from pih.study.compare_evals import (
+        compare_evaluations, evaluations_json, evaluations_markdown, is_eval_side, load_evaluations,
+    )
+
+    a = _eval_file(tmp_path / "a.json", ["full"] * 8 + ["touch"] * 2)
+    b = _eval_file(tmp_path / "b.json", ["full"] * 5 + ["force_abort"] * 3 + ["full", "force_abort"])
+    doc = json.loads(Path(b).read_text())
+    doc["episodes"].reverse()
+    Path(b).write_text(json.dumps(doc))
+    c = compare_evaluations(load_evaluations(a), load_evaluations(b))
+    want = {"a": {**dict.fromkeys(OUTCOMES, 0.0), "full": 80.0, "touch": 20.0},
+            "b": {**dict.fromkeys(OUTCOMES, 0.0), "full": 60.0, "force_abort": 40.0}}
+    assert "A 80.0 %, B 60.0 %" in c.line() and c.line().startswith("B - A -20.0 points")
+    md = evaluations_markdown(c)
+    assert "A 80.0 %, B 60.0 %, **B - A -20.0**" in md and "(B only 1, A only 3;" in md
+    for side in ("a", "b"):
+        assert f"| {side.upper()} | " + " | ".join(f"{want[side][o]:.1f}" for o in OUTCOMES) + " |" in md
+    assert evaluations_json(c)["outcomes_percent"] == want
+    assert is_eval_side(f"{a}, {b}") and not is_eval_side(f"{a},{tmp_path / 'study'}")
+
+
 @pytest.mark.parametrize("case, message", [
     ("seeds differ", "starts from another initial condition"),
     ("episodes differ", "has 10 episodes and"),

@@ -116,6 +116,69 @@ def test_peg_offset_and_fixed_hole() -> None:
     assert episode["ee"][0][1] - hole[1] == pytest.approx(-0.015, abs=1e-4)
 
 
+def test_an_explicit_hole_gets_the_same_relative_starts_as_fixed_and_random() -> None:
+    """``hole=(x, y)`` puts every episode's hole there, and episode i starts where it starts relative
+    to the hole under ``fixed`` and ``random`` (the same initial conditions in every protocol; an
+    explicit position that falls back to the training location fails)."""
+    at = (0.46, -0.07)
+    records = {hole: _expert(episodes=2, hole=hole, max_steps=1) for hole in (at, "fixed", "random")}
+    explicit = records[at]
+    assert explicit["hole"] == list(at) == explicit["settings"]["hole"]
+    assert all(e["hole_position"][:2] == pytest.approx(at, abs=1e-9) for e in explicit["episodes"])
+    for i, episode in enumerate(explicit["episodes"]):
+        start = np.subtract(episode["ee"][0], episode["hole_position"])
+        for hole in ("fixed", "random"):
+            other = records[hole]["episodes"][i]
+            assert other["seed"] == episode["seed"]
+            np.testing.assert_allclose(np.subtract(other["ee"][0], other["hole_position"]), start, atol=2e-5)
+
+
+def test_without_max_steps_an_episode_ends_at_the_envs_150_step_limit() -> None:
+    """``max_steps=None`` keeps the env's time limit (150 steps, 7.5 s): a policy that holds still is
+    truncated there, never touching (a rollout that ignores the env's truncation steps on; the
+    policy refuses to, so the test fails instead of hanging)."""
+    from pih.envs import MAX_EPISODE_STEPS
+    from pih.envs.peg_in_hole import EnvConfig
+
+    calls: list[int] = []
+
+    def hold(obs):
+        calls.append(len(obs["ee"]))
+        assert len(calls) <= MAX_EPISODE_STEPS, "stepped past the env's time limit"
+        return np.zeros((len(obs["ee"]), 3))
+
+    (record,) = run_chunk(StatelessPolicy(hold, ("ft", "ee")), EnvConfig(), [0], EvalSettings(episodes=1, hole="fixed"))
+    assert record.steps == MAX_EPISODE_STEPS == 150 == len(record.ee) - 1 == len(calls)
+    assert (record.outcome, record.protective_stop) == ("no_contact", False)
+
+
+def test_a_non_finite_action_names_its_episode_and_step() -> None:
+    """The error names the episode whose action is not finite, not the chunk's first (a lookup by
+    position in the chunk, or no check at all, fails)."""
+    from pih.envs.peg_in_hole import EnvConfig
+    from pih.evaluate import PolicyOutputError
+
+    def nan_in_the_second(obs):
+        actions = np.zeros((len(obs["ee"]), 3))
+        actions[1, 2] = np.nan
+        return actions
+
+    with pytest.raises(PolicyOutputError, match=r"non-finite action \[0.0, 0.0, nan\] in episode 5 at step 1;"):
+        run_chunk(StatelessPolicy(nan_in_the_second, ("ft", "ee")), EnvConfig(), [4, 5],
+                  EvalSettings(episodes=6, max_steps=2))
+
+
+def test_summary_line_gives_every_outcomes_percentage() -> None:
+    """``summary_line``: episodes, protocol, seed and each outcome's percentage in OUTCOMES order,
+    on a constructed record (percentages, not counts)."""
+    from pih.evaluate import summarize, summary_line
+
+    outcomes = ["full", "full", "touch", "no_contact"]
+    record = {"policy": "eef", "hole": "fixed", "seed": 7, "summary": summarize(outcomes)}
+    assert summary_line(record) == ("eef: 4 episodes, hole fixed, seed 7: "
+                                    "full 50% partial 0% touch 25% force_abort 0% no_contact 25%")
+
+
 def test_wrongly_shaped_actions_raise() -> None:
     from pih.envs.peg_in_hole import EnvConfig
 
@@ -194,6 +257,29 @@ def test_cli_writes_the_record_and_a_summary_line(checkpoint: Path, tmp_path: Pa
     assert record["hole"] == "random" and len(record["episodes"]) == 2  # auto: goal independent -> random
     assert main(argv) == 2  # an existing output is refused
     assert "already exists; use --force" in capsys.readouterr().err
+
+
+def test_cli_passes_seed_batch_trace_and_the_auto_hole_to_the_evaluation(tmp_path: Path, capsys) -> None:
+    """``pih eval --seed --batch --trace failures`` reach the record (episode i resets with
+    ``episode_seed(seed, i)``), ``--hole auto`` is fixed for the expert (told the hole: not goal
+    independent), and ``--force`` overwrites (an option the CLI drops, or a refusal despite
+    ``--force``, fails)."""
+    from pih.sim.scene import SceneConfig
+
+    out = tmp_path / "eval.json"
+    argv = ["eval", "--expert", "--episodes", "2", "--seed", "5", "--batch", "1", "--max-steps", "3",
+            "--trace", "failures", "--workers", "1", "--json", str(out), "--no-progress"]
+    assert main(argv) == 0
+    record = json.loads(out.read_text())
+    assert record["seed"] == 5 and [e["seed"] for e in record["episodes"]] == [episode_seed(5, i) for i in range(2)]
+    assert record["hole"] == "fixed" and record["goal_independent"] is False
+    assert all(e["hole_position"][:2] == pytest.approx(SceneConfig().train_hole_xy) for e in record["episodes"])
+    assert (record["settings"]["batch"], record["settings"]["trace"]) == (1, "failures")
+    assert all(e["outcome"] != "full" and len(e["trace"]["tip"]) == e["steps"] + 1 == 4 for e in record["episodes"])
+    out.write_text("an earlier record")
+    assert main([*argv, "--force"]) == 0
+    assert json.loads(out.read_text())["episodes"] == record["episodes"]
+    assert capsys.readouterr().out.startswith("expert: 2 episodes, hole fixed, seed 5: full 0% ")
 
 
 def _one_line_error(argv: list[str], capsys) -> str:
@@ -326,6 +412,46 @@ def test_failures_mode_keeps_every_failure_and_the_first_successes() -> None:
     assert len(failed) == 6 and len(full) == 6 > TRACE_SUCCESSES  # what seed 0's 12 starts give
     assert all("trace" in e for e in failed)
     assert [("trace" in e) for e in full] == [i < TRACE_SUCCESSES for i in range(len(full))]
+
+
+def _press_down(obs) -> np.ndarray:
+    return np.tile([0.0, 0.0, -0.002], (len(obs["ee"]), 1))
+
+
+def test_a_protective_stop_is_recorded_with_the_papers_grade_and_counted() -> None:
+    """Pressing straight down from a corner of the start square trips the stop on the surface: each
+    episode records force_abort, ``protective_stop``, the paper's grade ``touch`` (it never entered),
+    depth 0 and a peak force over the limit, and the summary counts the stops (a record that drops
+    the flag, grades by our outcome or stores another quantity as depth fails)."""
+    from pih.envs.peg_in_hole import EnvConfig
+
+    settings = EvalSettings(episodes=2, hole="fixed", seed=0, batch=2, max_steps=40, peg_offset=(0.015, 0.015))
+    record = evaluate(_FunctionSource(_press_down), settings)
+    for episode in record["episodes"]:
+        grades = (episode["outcome"], episode["paper_outcome"], episode["protective_stop"])
+        assert grades == ("force_abort", "touch", True)
+        assert episode["steps"] < 40 and episode["depth"] == 0.0
+        assert episode["peak_force"] > EnvConfig().outcomes.force_limit
+    paper = record["summary"]["paper"]
+    assert paper["protective_stop"] == 2 and paper["counts"]["touch"] == 2 and paper["percent"]["touch"] == 100.0
+
+
+def _descend_by_batch(obs) -> np.ndarray:
+    """Down 0.5 mm a step per episode in the lockstep batch: actions that show how episodes were chunked."""
+    n = len(obs["ee"])
+    return np.tile([0.0, 0.0, -0.0005 * n], (n, 1))
+
+
+def test_chunks_are_cut_by_batch_never_by_the_worker_count() -> None:
+    """4 episodes at ``batch=3`` run as chunks of 3 and 1 for any worker count: 2 workers give the
+    record of 1, and the first three episodes descend 3x as far as the last (a pool that cuts its
+    chunks by the worker count, 2 + 2, fails)."""
+    settings = EvalSettings(episodes=4, hole="fixed", seed=2, batch=3, max_steps=3)
+    one = evaluate(_FunctionSource(_descend_by_batch), settings, workers=1)
+    two = evaluate(_FunctionSource(_descend_by_batch), settings, workers=2)
+    assert strip_timing(two) == strip_timing(one)
+    dz = [e["ee"][-1][2] - e["ee"][0][2] for e in one["episodes"]]
+    assert dz == pytest.approx([-0.0045] * 3 + [-0.0015], abs=5e-4)
 
 
 def test_unknown_trace_mode_is_a_pih_error() -> None:
