@@ -54,8 +54,14 @@ def test_reference_is_complete(reference: Path) -> None:
         assert [len(m) for m in masks] == [7, 2, 3]  # 60/20/20 of 12, rounded
 
 
-def test_same_content_whatever_the_workers(reference: Path, tmp_path: Path) -> None:
+def test_same_content_whatever_the_workers(reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from pih.data import workers
+
+    pools: list[int] = []  # the two workers are a pool of processes, not this process (a mutation ran them inline)
+    real_pool = workers._run_pool
+    monkeypatch.setattr(workers, "_run_pool", lambda job, indices, n: pools.append(n) or real_pool(job, indices, n))
     summary = collect(tmp_path / "two.hdf5", EPISODES, seed=3, workers=2, progress=False)
+    assert pools == [2]
     assert content_hash(summary.out) == content_hash(reference)
     other_seed = collect(tmp_path / "seed4.hdf5", 2, seed=4, workers=1, progress=False)
     with open_demos(other_seed.out) as a, open_demos(reference) as b:
@@ -280,3 +286,24 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+@pytest.mark.parametrize("field, value", [
+    ("format_version", -1), ("episodes", 3), ("seed", 2), ("hole", "random"),
+    ("env_config", dict(EnvConfig().to_dict(), max_step=0.001)),
+    ("expert_config", dict(asdict(ExpertConfig()), press_depth=0.02)),
+    ("noise", {"sigma": [0.0003] * 3}), ("mujoco_version", "0.0.1"), ("pih_version", "0.0.1"),
+])
+def test_a_resume_is_refused_when_any_one_setting_differs(field: str, value: object, tmp_path: Path) -> None:
+    """A shard folder whose manifest differs from this run's in one setting alone (every one that decides what
+    the episodes are) is refused on --resume, naming it, and left as it was. Catches a field dropped from
+    ``SETTINGS``: its shards would be merged with episodes simulated under other settings."""
+    out = tmp_path / "demos.hdf5"
+    run = make_manifest({"episodes": 2, "seed": 1, "hole": "fixed", "env_config": EnvConfig().to_dict(),
+                         "expert_config": asdict(ExpertConfig()), "noise": None})
+    assert field in run
+    write_manifest(partial_dir(out), run | {field: value})
+    before = snapshot(tmp_path)
+    with pytest.raises(PihError, match=f"cannot resume .*its {field} differ"):
+        collect(out, 2, seed=1, workers=1, resume=True, progress=False)
+    assert snapshot(tmp_path) == before

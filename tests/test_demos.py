@@ -396,3 +396,16 @@ def test_an_unchanged_file_is_validated_once_and_a_changed_one_again(demo_file: 
     with pytest.raises(PihError, match=re.escape(BAD["missing_key"])):
         open_demos(path)
     assert len(walks) > demos
+
+
+def test_a_shard_under_a_name_pih_would_not_write_is_discarded(tmp_path: Path, episode: Episode) -> None:
+    """A valid shard copied under a non-canonical name of its index (seven digits) is discarded and deleted, the
+    canonical one kept: a resume merges only the files pih writes. Catches ``scan_shards`` matching the index
+    alone."""
+    path = write_shard(tmp_path, 5, episode)
+    other = tmp_path / "episode_0000005.npz"
+    shutil.copyfile(path, other)
+    assert read_shard(other, 5, episode.seed) is not None, "the same bytes: valid as a shard"
+    valid, discarded = scan_shards(tmp_path, {5: episode.seed})
+    assert list(valid) == [5] and discarded == [other]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]

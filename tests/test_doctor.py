@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,3 +36,31 @@ def test_doctor_fails_with_the_fix_when_rendering_cannot_work() -> None:
     assert "Traceback" not in result.stderr
     assert "apt-get install libegl1" in result.stderr
     assert "no working OpenGL backend" in result.stdout
+
+
+def test_doctor_reports_threads_cores_and_each_cache_folders_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture) -> None:
+    """The torch line names torch's thread count, the cpu line the core count, and the cache lines the cache's
+    total and each folder's size in MB (10^6 bytes) counting files in subfolders. Catches another thread count,
+    sizes in other units or of the top level only, and a folder left out."""
+    import torch
+
+    from pih.threads import torch_threads
+
+    monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path))
+    (tmp_path / "features" / "deep").mkdir(parents=True)
+    (tmp_path / "features" / "a.bin").write_bytes(b"x" * 1_000_000)
+    (tmp_path / "features" / "deep" / "b.bin").write_bytes(b"x" * 1_500_000)
+    (tmp_path / "encoders").mkdir()
+    (tmp_path / "encoders" / "w.bin").write_bytes(b"x" * 300_000)
+    threads = os.cpu_count() + 1  # neither the core count nor this machine's default
+    with torch_threads(threads):
+        assert main(["doctor"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    torch_line = next(line for line in lines if line.startswith("torch "))
+    assert f", {threads} threads," in torch_line and torch.get_num_threads() != threads
+    assert next(line for line in lines if line.startswith("cpu ")).startswith(f"cpu         {os.cpu_count()} cores,")
+    cache = lines.index(next(line for line in lines if line.startswith("cache ")))
+    assert lines[cache].endswith(f"{tmp_path} (2.8 MB)")
+    folders = [line.split() for line in lines[cache + 1:cache + 3]]
+    assert folders == [["encoders", "0.3", "MB"], ["features", "2.5", "MB"]]

@@ -287,3 +287,76 @@ def test_two_processes_needing_the_same_features_compute_them_once(demos: Path, 
         t.join()
     assert len(calls) == 1 and len(results) == 2
     assert all(torch.equal(results[0][k], results[1][k]) for k in results[0])
+
+
+def _with_masks(source: Path, target: Path, drop: list[str]) -> Path:
+    """A copy of ``source`` whose masks no longer name ``drop`` (the demos stay in the file)."""
+    shutil.copyfile(source, target)
+    with h5py.File(target, "r+") as f:
+        for split in ("train", "valid", "test"):
+            names = [n for n in f[f"mask/{split}"][()] if n.decode() not in drop]
+            del f[f"mask/{split}"]
+            f.create_dataset(f"mask/{split}", data=np.array(names, dtype="S16"), shape=(len(names),))
+    return target
+
+
+def test_the_feature_pass_encodes_the_masked_demos_only(demos: Path, tmp_path: Path) -> None:
+    """A demo in the file but in no mask (a failed episode) is not encoded: the pass covers the demos that can be
+    trained on, each the encoder's output. Catches ``_masked_demos`` returning every demo of the file."""
+    with open_demos(demos) as f:
+        dropped = [f.split("test")[-1]]
+    path = _with_masks(demos, tmp_path / "masked.hdf5", dropped)
+    encoder = resolve_encoder_weights("random").build()
+    with open_demos(path) as f:
+        masked = sorted(n for s in ("train", "valid", "test") for n in f.split(s))
+        assert dropped[0] in f.demos and dropped[0] not in masked
+        names = [n for n in f.demos if n != dropped[0]][:1]
+        images = f.array(names[0], "image")
+    # every masked demo but one through as no images (the names are the point; encoding them all costs seconds)
+    got = features.compute_image_features(path, encoder, progress=False, names=None, batch_size=64,
+                                          transform=lambda name, x: x[:0] if name not in names else x)
+    assert sorted(got) == masked
+    with torch.no_grad():
+        torch.testing.assert_close(got[names[0]], encoder(torch.from_numpy(images)), rtol=1e-4, atol=1e-5)
+
+
+def test_an_aggregate_reuses_its_base_features_and_encodes_only_its_new_demos(demos: Path, tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """``extended_image_features(base, path)``: the base's cached features for its demos, only the demos new in
+    ``path`` encoded, the union cached under ``path``'s own key with metadata ``extends`` = the base's
+    fingerprint, and a later ``image_features(path)`` reads that entry. Catches recomputing the whole aggregate,
+    the new demos taken from the base's entry or ignored, and a cache entry under the base's key."""
+    import json
+
+    from safetensors import safe_open
+
+    monkeypatch.setenv("PIH_CACHE_DIR", str(tmp_path / "cache"))
+    weights = resolve_encoder_weights("random")
+    encoder = weights.build()
+    with open_demos(demos) as f:
+        new = [f.split("train")[-1], f.split("valid")[-1]]
+        masked = sorted(n for s in ("train", "valid", "test") for n in f.split(s))
+        new_images = {n: f.array(n, "image") for n in new}
+    base = _with_masks(demos, tmp_path / "base.hdf5", new)
+    aggregate = tmp_path / "aggregate.hdf5"
+    shutil.copyfile(demos, aggregate)
+    known = features.image_features(base, weights, encoder, progress=False)
+    assert sorted(known) == sorted(set(masked) - set(new))
+    asked: list[list[str] | None] = []
+    compute = features.compute_image_features
+    monkeypatch.setattr(features, "compute_image_features",
+                        lambda *a, **k: asked.append(k.get("names")) or compute(*a, **k))
+    got = features.extended_image_features(base, aggregate, weights, encoder, progress=False)
+    assert [sorted(n) for n in asked] == [sorted(new)], "only the new demos are encoded"
+    assert sorted(got) == masked
+    assert all(torch.equal(got[n], known[n]) for n in known), "the base's features as cached"
+    with torch.no_grad():
+        for n in new:
+            torch.testing.assert_close(got[n], encoder(torch.from_numpy(new_images[n])), rtol=1e-4, atol=1e-5)
+    fingerprint = features.dataset_fingerprint(aggregate)
+    target = features.feature_cache_path(fingerprint, weights)
+    with safe_open(str(target), "pt") as f:
+        info = json.loads(f.metadata()["pih"])
+    assert info["dataset_fingerprint"] == fingerprint and info["extends"] == features.dataset_fingerprint(base)
+    again = features.image_features(aggregate, weights, progress=False)
+    assert len(asked) == 1 and sorted(again) == masked and all(torch.equal(again[n], got[n]) for n in got)

@@ -257,3 +257,73 @@ def test_probe_is_fit_on_training_images_and_scored_on_held_out_ones(tiny_weight
     expected = ps.linear_probe(ps.features(random, images[:TINY.probe_images]), fit, ps.features(random, held_images),
                                held_targets, TINY.probe_ridge)
     assert probe["random"]["loss"] == pytest.approx(expected["loss"], rel=1e-6)
+
+
+def _ramps(n: int, size: int = 60) -> torch.Tensor:
+    """``n`` uint8 images: red rises 4 per pixel to the right, green 4 per pixel downwards, blue 128."""
+    x = torch.arange(size, dtype=torch.uint8) * 4
+    image = torch.stack([x.view(1, size).expand(size, size), x.view(size, 1).expand(size, size),
+                         torch.full((size, size), 128, dtype=torch.uint8)], dim=-1)
+    return image.expand(n, size, size, 3).contiguous()
+
+
+def _unit(views: torch.Tensor) -> torch.Tensor:
+    """ImageNet-normalised views back on the [0, 1] scale."""
+    return views * torch.tensor(pt.IMAGENET_STD).view(1, 3, 1, 1) + torch.tensor(pt.IMAGENET_MEAN).view(1, 3, 1, 1)
+
+
+def test_geometry_is_a_centred_zoom_in_of_its_range_and_a_shift_of_up_to_max_pixels():
+    """On ramp images a view's interior is again a ramp: its slope is the zoom (the crop's side, one factor for
+    both axes, in [min_zoom, 1], so content grows) and its value at the centre the shift, in pixels, per axis
+    within +-max_shift_pixels and reaching near it. Catches a shift in half or twice the pixels (the [-1, 1]
+    scaling), a zoom out instead of in (1 / zoom) and zoom or shift on one axis only."""
+    n, size, a = 256, 60, 4 / 255
+    config = ps.SslConfig(max_shift_pixels=2.0, min_zoom=0.9, brightness=0, contrast=0, saturation=0, noise_std=0)
+    views = _unit(ps.augment(_ramps(n, size), config, torch.Generator().manual_seed(0)))
+    inner = torch.arange(6, size - 6, dtype=torch.float64)
+    centre = (size - 1) / 2
+    fits = []
+    for channel, axis in ((0, 1), (1, 2)):  # red along the width (mean over rows), green along the height
+        profile = views[:, channel].double().mean(dim=axis)[:, 6:size - 6] / a  # (n, inner), in pixels
+        design = torch.stack([inner - centre, torch.ones_like(inner)], dim=1)
+        coef = torch.linalg.lstsq(design, profile.T).solution  # (2, n): slope, value at the centre - centre
+        assert (design @ coef - profile.T).abs().max() < 0.05, "the view is still a linear ramp"
+        fits.append(coef)
+    (zoom_x, shift_x), (zoom_y, shift_y) = fits
+    torch.testing.assert_close(zoom_x, zoom_y, rtol=0, atol=1e-3)  # one centred square crop per view
+    assert zoom_x.min() >= 0.9 - 1e-3 and zoom_x.max() <= 1 + 1e-3 and zoom_x.min() < 0.91 and zoom_x.max() > 0.99
+    for shift in (shift_x - centre, shift_y - centre):
+        assert shift.abs().max() <= 2.0 + 1e-3 and shift.abs().max() > 1.9 and shift.min() < 0 < shift.max()
+    assert (shift_x - shift_y).abs().mean() > 0.3, "each axis draws its own shift"
+
+
+@pytest.mark.parametrize("name", ["brightness", "contrast", "saturation"])
+def test_each_colour_factor_is_drawn_per_image_in_one_plus_minus_its_strength(name):
+    """With only one colour augmentation on, each view is the image under one factor f: brightness scales the
+    pixels, contrast the distance from the image's mean grey, saturation the distance from each pixel's grey
+    (ITU-R 601 luma). f is recovered per image, lies in 1 +- 0.3 and covers that range. Catches a factor that
+    is dropped, applied to the wrong quantity or drawn from another range."""
+    n = 128
+    g = torch.Generator().manual_seed(4)
+    image = (torch.rand(1, 20, 20, 3, generator=g) * 100 + 60).round().to(torch.uint8).expand(n, 20, 20, 3)
+    off = dict(max_shift_pixels=0, min_zoom=1, brightness=0, contrast=0, saturation=0, noise_std=0)
+    view = _unit(ps.augment(image.contiguous(), ps.SslConfig(**(off | {name: 0.3})), torch.Generator().manual_seed(5)))
+    x = image[:1].permute(0, 3, 1, 2).double() / 255
+    grey = lambda t: 0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3]  # noqa: E731
+    reference = {"brightness": x, "contrast": x - grey(x).mean(dim=(2, 3), keepdim=True), "saturation": x - grey(x)}
+    base = x - reference[name]
+    ref = reference[name].expand(n, -1, -1, -1)
+    factor = ((view.double() - base) * ref).sum(dim=(1, 2, 3)) / (ref * ref).sum(dim=(1, 2, 3))
+    residual = view.double() - base - factor.view(n, 1, 1, 1) * ref
+    assert residual.abs().max() < 1e-4, "the view is the image under one factor"
+    assert factor.min() >= 0.7 - 1e-4 and factor.max() <= 1.3 + 1e-4
+    assert factor.min() < 0.72 and factor.max() > 1.28 and factor.std() > 0.1
+
+
+def test_noise_is_gaussian_of_noise_std_on_the_unit_scale():
+    """Noise only: a mid-grey image comes back with per-pixel noise of mean 0 and standard deviation noise_std
+    (0.02 of the [0, 1] range, not of 255 or of the normalised scale). Catches dropped or rescaled noise."""
+    image = torch.full((16, 30, 30, 3), 128, dtype=torch.uint8)
+    config = ps.SslConfig(max_shift_pixels=0, min_zoom=1, brightness=0, contrast=0, saturation=0, noise_std=0.02)
+    noise = _unit(ps.augment(image, config, torch.Generator().manual_seed(6))) - 128 / 255
+    assert abs(float(noise.mean())) < 1e-3 and abs(float(noise.std()) - 0.02) < 5e-4
