@@ -212,7 +212,20 @@ def test_cli_pretrains_a_randomised_conditions_own_encoder(fresh_cache, capsys):
 
 
 class _Rendered(Exception):
-    """Raised by the recording renderer below once it has seen what it was asked to render."""
+    """Raised by :func:`_stop_at_the_renderer`'s renderer once it has seen what it was asked to render."""
+
+
+def _stop_at_the_renderer(monkeypatch) -> list[tuple[dict, EnvConfig]]:
+    """Replace the pretext renderer by one that records ``(poses, env_config)`` and raises
+    :class:`_Rendered`: what pre-training asks to render, without rendering or training."""
+    seen: list[tuple[dict, EnvConfig]] = []
+
+    def stop(poses, env_config, progress):
+        seen.append((dict(poses), env_config))
+        raise _Rendered
+
+    monkeypatch.setattr(pt, "render_isolated", stop)
+    return seen
 
 
 @pytest.mark.parametrize("via", ["cli", "library"])
@@ -222,20 +235,14 @@ def test_a_condition_that_keeps_the_look_pretrains_on_the_ideal_images(via, fres
     every ideal ``--encoder-weights sim`` run would then find them."""
     from pih.envs.conditions import env_config_for
 
-    seen = []
-
-    def recording(poses, env_config, progress):
-        seen.append(env_config)
-        raise _Rendered
-
-    monkeypatch.setattr(pt, "render_isolated", recording)
+    seen = _stop_at_the_renderer(monkeypatch)
     with pytest.raises(_Rendered):
         if via == "cli":
             main(["pretrain", "--images", "64", "--epochs", "1", "--conditions", "tilt"])
         else:
             pt.ensure_sim_encoder(0, progress=False, config=TINY, env_config=env_config_for("tilt"))
     assert env_config_for("tilt").scene != EnvConfig().scene  # the case: tilt changes the scene
-    assert seen == [EnvConfig()]
+    assert [env for _, env in seen] == [EnvConfig()]
 
 
 def test_config_rejects_impossible_settings():
@@ -274,22 +281,12 @@ def test_pose_kinds_follow_their_fractions_and_fill_their_ranges():
     assert height.max() > 0.95 * top and abs(height.mean() - top / 2) < 0.05 * top
 
 
-class _PosesSeen(Exception):
-    pass
-
-
 def _poses_reaching_the_renderer(monkeypatch, seed: int) -> dict:
     """The (hole_xy, offset) sets :func:`pt.render_datasets` hands to the renderer (stopped there)."""
-    seen = {}
-
-    def stop(poses, env_config, progress):
-        seen.update(poses)
-        raise _PosesSeen
-
-    monkeypatch.setattr(pt, "render_isolated", stop)
-    with pytest.raises(_PosesSeen):
+    seen = _stop_at_the_renderer(monkeypatch)
+    with pytest.raises(_Rendered):
         pt.render_datasets(seed, TINY, EnvConfig(), progress=False)
-    return seen
+    return seen[-1][0]
 
 
 def test_held_out_poses_are_a_separate_stream_of_the_seed(monkeypatch):
