@@ -124,3 +124,16 @@ def test_bad_noise_settings_are_one_line_and_exit_status_2(flags: list[str], tmp
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "noise" in err[0], err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--noise", "0", "--noise-episodes", "0.5"], "--noise-episodes and --noise-steps need a --noise SIGMA_MM above 0"),
+    (["--noise", "0.5", "--noise-episodes", "0"], "--noise-episodes 0 perturbs no step; give a fraction above 0"),
+    (["--noise", "0.5", "--noise-steps", "0"], "--noise-steps 0 perturbs no step; give a fraction above 0"),
+])
+def test_noise_that_perturbs_nothing_names_what_makes_it_nothing(flags: list[str], message: str, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """A zero sigma and a zero fraction are refused with their own reasons (a zero fraction was
+    told its sigma of 0.5 mm was not above 0)."""
+    assert main(["collect", "--episodes", "2", "--out", str(tmp_path / "d.hdf5"), "--no-progress", *flags]) == 2
+    assert message in capsys.readouterr().err

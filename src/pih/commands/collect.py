@@ -59,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
     given = {k: v for k, v in fractions.items() if v is not None}
     noise = NoiseInjection.from_cli(args.noise, **given)
     if given and not noise.active:
+        if any(s > 0 for s in noise.sigma):
+            zero = " and ".join(f"--noise-{k} 0" for k, v in given.items() if v == 0)
+            raise PihError(f"{zero} perturbs no step; give a fraction above 0, or leave --noise out")
         raise PihError("--noise-episodes and --noise-steps need a --noise SIGMA_MM above 0")
     env_config = env_config_for(args.conditions)
     summary = collect(
