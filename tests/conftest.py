@@ -47,6 +47,15 @@ def real_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.fixture
+def ordinary_file_mode() -> int:
+    """The permission bits of a file the user writes (0o666 less the umask): what an artefact
+    written through a temporary file (mkstemp's 0o600) must end with."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Run a module's torch work on one thread (small MLPs: 2 threads only add contention)."""

@@ -165,7 +165,7 @@ def test_partial_run_is_refused_then_resumed_only_with_its_settings(tmp_path: Pa
     assert snapshot(tmp_path) == before
 
 
-def test_force_replaces_output_and_partial_run(reference: Path, tmp_path: Path) -> None:
+def test_force_replaces_output_and_partial_run(reference: Path, tmp_path: Path, ordinary_file_mode: int) -> None:
     out = tmp_path / "demos.hdf5"
     out.write_text("not a dataset")
     partial_dir(out).mkdir()
@@ -173,7 +173,7 @@ def test_force_replaces_output_and_partial_run(reference: Path, tmp_path: Path) 
     summary = collect(out, EPISODES, seed=3, workers=1, force=True, progress=False)
     assert summary.episodes == EPISODES and content_hash(out) == content_hash(reference)
     assert not partial_dir(out).exists()
-    assert (out.stat().st_mode & 0o777) == 0o666 & ~_umask(), "the dataset gets ordinary permissions"
+    assert (out.stat().st_mode & 0o777) == ordinary_file_mode, "the dataset gets ordinary permissions"
 
 
 def test_failed_episodes_are_stored_but_not_in_masks(tmp_path: Path) -> None:
@@ -280,12 +280,6 @@ def test_cli_bad_settings_exit_2(args: list[str], message: str, tmp_path: Path, 
     err = capsys.readouterr().err
     assert status == 2 and err.count("\n") == 1 and message in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 @pytest.mark.parametrize("field, value", [

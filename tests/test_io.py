@@ -4,19 +4,12 @@ killed write's leftovers are found and removed for their target alone."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 from pih.errors import PihError
 from pih.io import atomic_path, new_file_path, remove_stale, write_json
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def test_a_write_that_fails_leaves_the_old_file_and_no_temporary_file(tmp_path: Path) -> None:
@@ -30,14 +23,15 @@ def test_a_write_that_fails_leaves_the_old_file_and_no_temporary_file(tmp_path: 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
 
 
-def test_a_finished_write_replaces_the_file_with_ordinary_permissions(tmp_path: Path) -> None:
+def test_a_finished_write_replaces_the_file_with_ordinary_permissions(tmp_path: Path,
+                                                                     ordinary_file_mode: int) -> None:
     """mkstemp's files are 0600; an artefact (a record, a checkpoint) is readable as any file the
     user writes (0666 less the umask), so a study folder can be shared."""
     target = tmp_path / "eval.json"
     target.write_text("old")
     write_json(target, {"n": 2})
     assert target.read_text() == '{\n  "n": 2\n}\n'
-    assert (target.stat().st_mode & 0o777) == 0o666 & ~_umask()
+    assert (target.stat().st_mode & 0o777) == ordinary_file_mode
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json"]
 
 

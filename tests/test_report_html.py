@@ -392,11 +392,10 @@ def _parse(text: str) -> _Tables:
 def _constructed_record(counts: dict[str, int], rng: np.random.Generator) -> dict:
     """Episodes with these outcome counts in a shuffled episode order; stops are the protective stop
     (``force_abort``), the first one inside the hole (the paper's partial), the rest on the surface."""
-    grade = {"full": "full", "partial": "partial", "touch": "touch", "no_contact": "no_contact"}
     episodes, stops = [], 0
     for outcome, n in counts.items():
         for _ in range(n):
-            g = grade.get(outcome) or ("partial" if stops == 0 else "touch")
+            g = outcome if outcome != "force_abort" else ("partial" if stops == 0 else "touch")
             stops += outcome == "force_abort"
             episodes.append({"outcome": outcome, "paper_outcome": g, "protective_stop": outcome == "force_abort"})
     order = rng.permutation(len(episodes))

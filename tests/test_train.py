@@ -48,6 +48,12 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     return Policy.load(run).module.state_dict()
 
 
+def _metrics(run: Path) -> list[dict[str, str]]:
+    """The rows of a run's metrics.csv, one per epoch."""
+    with open(run / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
 def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_path: Path) -> None:
     run = train(_cfg(demos, tmp_path / "run", horizon=2, eef=eef), progress=False)
     config = json.loads((run / "config.json").read_text())
@@ -55,8 +61,7 @@ def test_run_folder_holds_the_documented_artefacts(demos: Path, eef: Path, tmp_p
     assert config["controller"]["name"] == "resnet+ee+ft-feat" and config["controller"]["goal_independent"] is False
     assert config["train_config"]["horizon"] == 2 and config["eef"]["controller"] == "eef"
     assert config["dataset"]["fingerprint"] and config["provenance"]["torch_version"]
-    with open(run / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))
+    rows = _metrics(run)
     assert [int(r["epoch"]) for r in rows] == list(range(1, summary["epochs_run"] + 1))
     assert summary["valid_loss"] == pytest.approx(min(float(r["valid_loss"]) for r in rows), rel=1e-6)
     assert summary["best_epoch"] == 1 + int(np.argmin([float(r["valid_loss"]) for r in rows]))
@@ -72,8 +77,7 @@ def test_one_step_selection_keeps_the_epoch_with_the_best_one_step_valid_loss(de
             for sel in ("horizon", "one_step")}
     for sel, run in runs.items():
         summary = json.loads((run / "summary.json").read_text())
-        with open(run / "metrics.csv") as f:
-            rows = list(csv.DictReader(f))
+        rows = _metrics(run)
         column = "valid_loss_1step" if sel == "one_step" else "valid_loss"
         scores = [float(r[column]) for r in rows]
         assert summary["select"] == sel and summary["best_epoch"] == 1 + int(np.argmin(scores))
@@ -420,11 +424,6 @@ def test_cli_computes_features_on_every_core_and_trains_on_one(demos: Path, tmp_
 EARLY_STOP = dict(controller="eef", lr=0.3, lr_min_ratio=1.0, epochs=12, patience=1)
 """A constant, too large learning rate: the EEf's valid loss soon fails to improve for an epoch,
 so the run stops early and its best epoch is not its last."""
-
-
-def _metrics(run: Path) -> list[dict[str, str]]:
-    with open(run / "metrics.csv") as f:
-        return list(csv.DictReader(f))
 
 
 def _one_step_loss(policy: Policy, split) -> float:
