@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 
 import pih  # noqa: F401  (first: picks the headless GL backend before any test imports MuJoCo)
+from pih.errors import PihError
+from pih.study import tasks
 
 
 LONGEST_FIRST = ("test_reproduce.py", "test_crash_train.py", "test_sweep.py", "test_pretrain.py",
@@ -65,3 +67,37 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+class KindCalls(list):
+    """(task name, resume) for each call of :func:`recording_kind`'s kind, in call order; a task
+    whose name is in ``fail`` raises (outside the params, so its key stays the same)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fail: set[str] = set()
+
+
+@pytest.fixture()
+def recording_kind():
+    """A study task kind, ``"record"``, that writes its inputs' text and then its own name and a
+    ``;`` to its output, or, for a task without an output, to the file its ``cache_file`` param
+    names (a global cache file, like the features'). It returns ``{"value": params["v"]}`` (with
+    ``"path"``, the file written, for a task without an output) and records each call in the
+    :class:`KindCalls` it yields."""
+    calls = KindCalls()
+
+    def run(ctx: tasks.Context) -> dict:
+        calls.append((ctx.run.task.name, ctx.resume))
+        if ctx.run.task.name in calls.fail:
+            raise PihError("boom")
+        inputs = "".join(Path(p).read_text() for p in ctx.run.inputs.values())
+        target = ctx.out if ctx.run.task.output else Path(ctx.params["cache_file"])
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(inputs + ctx.run.task.name + ";")
+        result = {"value": ctx.params.get("v")}
+        return result if ctx.run.task.output else {**result, "path": str(target)}
+
+    tasks.KINDS["record"] = run
+    yield calls
+    del tasks.KINDS["record"]

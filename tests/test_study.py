@@ -130,35 +130,12 @@ def test_presets_are_the_sizes_the_readme_promises() -> None:
 
 
 # ------------------------------------------------------------------ the store and execute()
-FAIL: set[str] = set()
-"""Names of tasks the counting kind fails (outside the params, so the key stays the same)."""
-
-
-@pytest.fixture()
-def counting_kind():
-    """A task kind that appends to its output file and counts its calls."""
-    calls: list[tuple[str, bool]] = []
-
-    def run(ctx: tasks.Context) -> dict:
-        calls.append((ctx.run.task.name, ctx.resume))
-        if ctx.run.task.name in FAIL:
-            raise PihError("boom")
-        ctx.out.parent.mkdir(parents=True, exist_ok=True)
-        inputs = "".join(Path(p).read_text() for p in ctx.run.inputs.values())
-        ctx.out.write_text(inputs + ctx.run.task.name + ";")
-        return {"value": ctx.params.get("v")}
-
-    tasks.KINDS["count"] = run
-    yield calls
-    del tasks.KINDS["count"]
-
-
 def _graph(v: int = 1) -> tasks.Graph:
     g = tasks.Graph()
-    g.add(tasks.Task("a", "count", {"v": v}, output="out/a.txt", exclusive=True))
-    g.add(tasks.Task("b", "count", {"v": 2}, ("a",), output="out/b.txt"))
-    g.add(tasks.Task("c", "count", {"v": 3}, ("a",), output="out/c.txt"))
-    g.add(tasks.Task("d", "count", {"v": 4}, ("b", "c"), output="out/d.txt"))
+    g.add(tasks.Task("a", "record", {"v": v}, output="out/a.txt", exclusive=True))
+    g.add(tasks.Task("b", "record", {"v": 2}, ("a",), output="out/b.txt"))
+    g.add(tasks.Task("c", "record", {"v": 3}, ("a",), output="out/c.txt"))
+    g.add(tasks.Task("d", "record", {"v": 4}, ("b", "c"), output="out/d.txt"))
     return g
 
 
@@ -197,7 +174,7 @@ def _run(root: Path, g: tasks.Graph, force: bool = False, workers: int = 2) -> t
     return p, backend
 
 
-def test_run_plan_respects_deps_and_exclusive_tasks(tmp_path: Path, counting_kind) -> None:
+def test_run_plan_respects_deps_and_exclusive_tasks(tmp_path: Path, recording_kind) -> None:
     p, backend = _run(tmp_path, _graph())
     assert backend.batches == [["a"], ["b", "c"], ["d"]]
     assert (tmp_path / "out/d.txt").read_text() == "a;b;a;c;d;"
@@ -207,64 +184,59 @@ def test_run_plan_respects_deps_and_exclusive_tasks(tmp_path: Path, counting_kin
     assert (marker["executor"], marker["node"]) == ("inline", f"{socket.gethostname()}/{os.getpid()}")
 
 
-def test_finished_tasks_are_skipped_and_a_change_reruns_only_downstream(tmp_path: Path, counting_kind) -> None:
+def test_finished_tasks_are_skipped_and_a_change_reruns_only_downstream(tmp_path: Path, recording_kind) -> None:
     _run(tmp_path, _graph())
-    counting_kind.clear()
+    recording_kind.clear()
     p, _ = _run(tmp_path, _graph())
-    assert p.todo == () and counting_kind == []
+    assert p.todo == () and recording_kind == []
     p, _ = _run(tmp_path, _graph(v=5))  # a's setting changed: everything below it reruns
     assert p.todo == ("a", "b", "c", "d")
-    counting_kind.clear()
+    recording_kind.clear()
     (tmp_path / "out/c.txt").unlink()  # a lost output is recomputed, with what depends on nothing else
     p, _ = _run(tmp_path, _graph(v=5))
-    assert p.todo == ("c",) and counting_kind == [("c", False)]
+    assert p.todo == ("c",) and recording_kind == [("c", False)]
     events = tasks.Store(tmp_path).events()
     assert [e["task"] for e in events if e["event"] == "start"].count("a") == 2
 
 
-def test_a_rerun_invalidates_the_old_marker_before_touching_the_output(tmp_path: Path, counting_kind) -> None:
+def test_a_rerun_invalidates_the_old_marker_before_touching_the_output(tmp_path: Path, recording_kind) -> None:
     _run(tmp_path, _graph(v=1))
-    FAIL.add("a")
-    try:
-        with pytest.raises(PihError, match="task a failed: boom"):
-            _run(tmp_path, _graph(v=2))  # a's output is being replaced when it dies
-    finally:
-        FAIL.clear()
+    recording_kind.fail.add("a")
+    with pytest.raises(PihError, match="task a failed: boom"):
+        _run(tmp_path, _graph(v=2))  # a's output is being replaced when it dies
     p = tasks.plan(tmp_path, _graph(v=1))  # back to the old settings: a is not "done" any more
     assert "a" in p.todo
 
 
-def test_force_reruns_everything(tmp_path: Path, counting_kind) -> None:
+def test_force_reruns_everything(tmp_path: Path, recording_kind) -> None:
     _run(tmp_path, _graph())
-    counting_kind.clear()
+    recording_kind.clear()
     p, _ = _run(tmp_path, _graph(), force=True)
-    assert p.done == () and [n for n, _ in counting_kind] == ["a", "b", "c", "d"]
+    assert p.done == () and [n for n, _ in recording_kind] == ["a", "b", "c", "d"]
 
 
-def test_a_failed_task_stops_the_graph_and_keeps_finished_work(tmp_path: Path, counting_kind) -> None:
-    FAIL.add("c")
-    try:
-        with pytest.raises(PihError, match="task c failed: boom"):
-            _run(tmp_path, _graph())
-    finally:
-        FAIL.clear()
+def test_a_failed_task_stops_the_graph_and_keeps_finished_work(tmp_path: Path, recording_kind) -> None:
+    recording_kind.fail.add("c")
+    with pytest.raises(PihError, match="task c failed: boom"):
+        _run(tmp_path, _graph())
+    recording_kind.fail.clear()
     store = tasks.Store(tmp_path)
     assert store.read_marker("b") is not None and store.read_marker("d") is None
     assert [e["event"] for e in store.events() if e["task"] == "c"] == ["start", "fail"]
-    counting_kind.clear()
+    recording_kind.clear()
     p, _ = _run(tmp_path, _graph())
     assert p.todo == ("c", "d")
-    assert counting_kind == [("c", True), ("d", False)]  # c's attempt had this key: resumed
+    assert recording_kind == [("c", True), ("d", False)]  # c's attempt had this key: resumed
 
 
-def test_an_interrupted_attempt_with_another_key_starts_over(tmp_path: Path, counting_kind) -> None:
+def test_an_interrupted_attempt_with_another_key_starts_over(tmp_path: Path, recording_kind) -> None:
     g = _graph()
     p = tasks.plan(tmp_path, g)
     store = tasks.Store(tmp_path)
     store.folder.mkdir(parents=True)
     (store.started("a")).write_text(json.dumps({"key": "something-else"}))
     tasks.execute(tasks.task_run(tmp_path, p, "a", cores=1))
-    assert counting_kind == [("a", False)]
+    assert recording_kind == [("a", False)]
 
 
 def test_a_torn_log_line_is_skipped(tmp_path: Path) -> None:
@@ -308,14 +280,14 @@ class OneAtATimeBackend(InlineBackend):
         return [(handle, tasks.execute(run), None)]
 
 
-def test_an_exclusive_task_never_runs_beside_another_and_width_is_kept(tmp_path: Path, counting_kind) -> None:
+def test_an_exclusive_task_never_runs_beside_another_and_width_is_kept(tmp_path: Path, recording_kind) -> None:
     """x and y run together (2 workers); z (exclusive, after x) waits until y is done too, and
     nothing starts beside it; with one worker no two tasks ever run together."""
     g = tasks.Graph()
-    g.add(tasks.Task("x", "count", {"v": 1}, output="out/x.txt"))
-    g.add(tasks.Task("y", "count", {"v": 2}, output="out/y.txt"))
-    g.add(tasks.Task("z", "count", {"v": 3}, ("x",), output="out/z.txt", exclusive=True))
-    g.add(tasks.Task("w", "count", {"v": 4}, ("x",), output="out/w.txt"))
+    g.add(tasks.Task("x", "record", {"v": 1}, output="out/x.txt"))
+    g.add(tasks.Task("y", "record", {"v": 2}, output="out/y.txt"))
+    g.add(tasks.Task("z", "record", {"v": 3}, ("x",), output="out/z.txt", exclusive=True))
+    g.add(tasks.Task("w", "record", {"v": 4}, ("x",), output="out/w.txt"))
     backend = OneAtATimeBackend()
     executors.run_plan(tmp_path, tasks.plan(tmp_path, g), backend, workers=2)
     assert {"x", "y"} in backend.together

@@ -18,31 +18,11 @@ from pih.study import tasks
 from pih.study.presets import PRESETS
 
 
-@pytest.fixture()
-def writing_kind():
-    """A task kind that writes its name (after its inputs') to its output, or for a task without
-    an output to the file its params name (a global cache file, like the features'); records
-    (name, resume) per call."""
-    calls: list[tuple[str, bool]] = []
-
-    def run(ctx: tasks.Context) -> dict:
-        calls.append((ctx.run.task.name, ctx.resume))
-        inputs = "".join(Path(p).read_text() for p in ctx.run.inputs.values())
-        target = ctx.out if ctx.run.task.output else Path(ctx.params["cache_file"])
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(inputs + ctx.run.task.name + ";")
-        return {"path": str(target)} if not ctx.run.task.output else {}
-
-    tasks.KINDS["write"] = run
-    yield calls
-    del tasks.KINDS["write"]
-
-
 def _graph(cache_file: Path) -> tasks.Graph:
     g = tasks.Graph()
-    g.add(tasks.Task("data", "write", {"v": 1}, output="data/a.txt"))
-    g.add(tasks.Task("cache", "write", {"cache_file": str(cache_file)}, ("data",)))  # output lives outside the study
-    g.add(tasks.Task("fit", "write", {"v": 2}, ("data", "cache"), output="runs/fit.txt"))
+    g.add(tasks.Task("data", "record", {"v": 1}, output="data/a.txt"))
+    g.add(tasks.Task("cache", "record", {"cache_file": str(cache_file)}, ("data",)))  # output lives outside the study
+    g.add(tasks.Task("fit", "record", {"v": 2}, ("data", "cache"), output="runs/fit.txt"))
     return g
 
 
@@ -53,7 +33,7 @@ def _run_all(root: Path, g: tasks.Graph, force: bool = False) -> tasks.Plan:
     return p
 
 
-def test_a_code_only_change_reruns_nothing_and_is_named(tmp_path: Path, writing_kind,
+def test_a_code_only_change_reruns_nothing_and_is_named(tmp_path: Path, recording_kind,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """Keys cover settings, not code (README: a warm rerun after code-free commits reuses every
     task); the cached tasks of another commit are listed for the note. Catches a key that covers
@@ -78,19 +58,19 @@ def test_a_bumped_task_version_changes_every_key(tmp_path: Path, monkeypatch: py
     assert all(before[n] != after[n] for n in before)
 
 
-def test_a_lost_cache_file_reruns_its_task_and_nothing_else(tmp_path: Path, writing_kind) -> None:
+def test_a_lost_cache_file_reruns_its_task_and_nothing_else(tmp_path: Path, recording_kind) -> None:
     """A task whose output is a global cache file (features) is done only while that file exists:
     a cleared cache recomputes it under the same key; its dependants keep theirs."""
     cache_file = tmp_path / "cache" / "feat.txt"
     root, g = tmp_path / "study", _graph(cache_file)
     _run_all(root, g)
     cache_file.unlink()
-    writing_kind.clear()
+    recording_kind.clear()
     assert _run_all(root, g).todo == ("cache",)
-    assert writing_kind == [("cache", False)] and cache_file.read_text() == "data;cache;"
+    assert recording_kind == [("cache", False)] and cache_file.read_text() == "data;cache;"
 
 
-def test_force_starts_an_interrupted_attempt_over(tmp_path: Path, writing_kind) -> None:
+def test_force_starts_an_interrupted_attempt_over(tmp_path: Path, recording_kind) -> None:
     """An attempt of the same key left behind is resumed by a plain rerun, never under --force."""
     root, g = tmp_path / "study", _graph(tmp_path / "cache" / "feat.txt")
     p = tasks.plan(root, g)
@@ -98,11 +78,11 @@ def test_force_starts_an_interrupted_attempt_over(tmp_path: Path, writing_kind) 
     store.folder.mkdir(parents=True)
     store.started("data").write_text(json.dumps({"key": p.keys["data"]}))
     tasks.execute(tasks.task_run(root, p, "data", cores=1, force=True))
-    assert writing_kind == [("data", False)]
+    assert recording_kind == [("data", False)]
     store.started("data").write_text(json.dumps({"key": p.keys["data"]}))
     store.marker("data").unlink()
     tasks.execute(tasks.task_run(root, p, "data", cores=1))
-    assert writing_kind[-1] == ("data", True)
+    assert recording_kind[-1] == ("data", True)
 
 
 def test_an_output_its_writer_refuses_to_resume_is_started_over(tmp_path: Path) -> None:
