@@ -142,3 +142,18 @@ def test_testbed_geometry_and_start_are_the_documented_ones(env: PegInHoleEnv) -
     assert obs["ft"][2] == pytest.approx(0.4905, abs=1e-4)
     np.testing.assert_allclose(info["hole_position"], [0.40, 0.0, s.platform_height])
     assert env.tip()[2] - info["hole_position"][2] == pytest.approx(0.020, abs=1e-3)
+
+
+def test_the_wrist_camera_has_a_62_degree_field_of_view_behind_and_above_the_peg(env: PegInHoleEnv) -> None:
+    """The testbed table's camera: 62 deg vertical field of view, on the end effector behind (-x)
+    and above the peg tip, in the compiled model the renderer uses."""
+    import mujoco
+
+    from pih.sim.scene import NAMES
+
+    env.reset(seed=0)
+    cam = env.model.camera(NAMES.camera).id
+    assert env.model.cam_fovy[cam] == pytest.approx(62.0)
+    mujoco.mj_forward(env.model, env.data)
+    offset = env.data.cam_xpos[cam] - env.tip()
+    assert offset[0] < 0 and offset[2] > 0

@@ -130,6 +130,20 @@ def test_rollouts_are_the_same_for_any_worker_count(dagger_run: DaggerConfig) ->
             np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
 
 
+def test_cli_defaults_are_200_rollouts_at_the_demos_hole_and_beta_halved_from_0_5(tmp_path: Path) -> None:
+    """The README's ``pih dagger``: 200 rollouts a round by default, the hole where the demos were
+    (fixed), beta 0.5 in round 1 and halved each round after; the flags' defaults and the library's
+    agree, so a default changed in one place only fails."""
+    from pih.cli import build_parser
+
+    args = build_parser().parse_args(["dagger", "--data", str(tmp_path / "d.hdf5"), "--controller", "resnet",
+                                      "--out", str(tmp_path / "dag")])
+    assert (args.episodes, args.hole, args.beta, args.beta_decay) == (200, "fixed", 0.5, 0.5)
+    cfg = DaggerConfig(train=None, out=tmp_path / "dag")
+    assert (cfg.episodes, cfg.hole, cfg.beta, cfg.beta_decay, cfg.rounds) == (200, "fixed", 0.5, 0.5, args.rounds)
+    assert [cfg.beta_of(r) for r in (1, 2, 3)] == [0.5, 0.25, 0.125]
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--rounds", "0"], "rounds must be >= 1"),
     (["--beta", "1.5"], "beta must be in [0, 1]"),

@@ -412,6 +412,7 @@ def test_failures_mode_keeps_every_failure_and_the_first_successes() -> None:
     assert len(failed) == 6 and len(full) == 6 > TRACE_SUCCESSES  # what seed 0's 12 starts give
     assert all("trace" in e for e in failed)
     assert [("trace" in e) for e in full] == [i < TRACE_SUCCESSES for i in range(len(full))]
+    assert sum("trace" in e for e in full) == 3  # the README: each evaluation keeps its first three full insertions'
 
 
 def _press_down(obs) -> np.ndarray:

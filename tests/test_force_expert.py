@@ -57,6 +57,22 @@ def test_it_yields_to_the_wall_against_the_lateral_force() -> None:
     assert pressed[1] == pytest.approx(0.0, abs=1e-9)
 
 
+def test_it_yields_only_over_2_newtons_by_one_over_the_servo_stiffness() -> None:
+    """The README's reflex: in the hole on the axis, a lateral force over 2 N (its magnitude, not
+    each axis) moves the set-point against it by 1 / k_servo = 0.2 mm per N; 1.9 N leaves it where
+    it is. Catches another threshold, a per-axis test or a gain that is not the servo's compliance."""
+    from pih.sim.scene import SceneConfig
+
+    gain = 1 / SceneConfig().servo_kp
+    assert gain == pytest.approx(0.0002)
+    calm, _ = label(state((0, 0, -4), (0, 0, -4.5), force=(1.9, 0, 0)), CFG, MAX_STEP)
+    assert calm[:2] == pytest.approx([0.0, 0.0], abs=1e-12)
+    pushed, _ = label(state((0, 0, -4), (0, 0, -4.5), force=(2.5, 0, 0)), CFG, MAX_STEP)
+    assert pushed[:2] == pytest.approx([-2.5 * gain, 0.0], abs=1e-9)
+    diagonal, _ = label(state((0, 0, -4), (0, 0, -4.5), force=(1.5, -1.5, 0)), CFG, MAX_STEP)  # 2.12 N
+    assert diagonal[:2] == pytest.approx([-1.5 * gain, 1.5 * gain], abs=1e-9)
+
+
 def test_it_realigns_when_its_descent_is_blocked() -> None:
     # in the hole, the set-point 3 mm below the tip: the peg is stuck, stop pushing
     action, phase = label(state((0.1, 0, -4), (0.1, 0, -7)), CFG, MAX_STEP)

@@ -45,6 +45,9 @@ def test_defaults_are_the_named_datasheets_noise() -> None:
     assert DATASHEET == "Robotiq FT 300-S"
     assert r.noise_std == (0.1, 0.1, 0.1, 0.005, 0.005, 0.003)
     assert r.time_constant == pytest.approx(1 / (2 * math.pi * 10.0))
+    # the README's assumptions beyond the datasheet: bias std twice the noise, drift 0.02 N and 0.001 N*m per sqrt(s)
+    assert r.bias_std == pytest.approx([2 * s for s in r.noise_std], abs=1e-12)
+    assert r.drift == (0.02, 0.02, 0.02, 0.001, 0.001, 0.001)
 
 
 def test_white_noise_has_the_set_std_per_axis_and_no_mean() -> None:

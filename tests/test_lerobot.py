@@ -197,6 +197,20 @@ def test_every_frame_is_lossless(exported: Path, source: dict) -> None:
     assert worst == MAX_PIXEL_ERROR == 0
 
 
+def test_every_second_frame_is_a_keyframe(exported: Path) -> None:
+    """The README's video: H.264 with a keyframe every 2 frames, as LeRobot writes (what its
+    random-access decoders seek to; x264 adds one where an episode cuts to the next and counts on
+    from there); a file written with the encoder's default GOP or any longer one fails."""
+    path = exported / VIDEO_PATH.format(video_key=WRIST, chunk_index=0, file_index=0)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264"
+        packets = sorted((p.pts, p.is_keyframe) for p in container.demux(stream) if p.pts is not None)
+    assert len(packets) == _info(exported)["total_frames"]
+    keys = [i for i, (_, key) in enumerate(packets) if key]
+    assert keys[0] == 0 and np.diff(keys + [len(packets)]).max() <= 2, keys
+
+
 def test_stats_are_the_statistics_of_every_frame(exported: Path, source: dict) -> None:
     stats = json.loads((exported / "meta/stats.json").read_text())
     assert set(stats) == set(_info(exported)["features"])
@@ -249,6 +263,8 @@ def test_a_noise_injected_collection_keeps_its_executed_actions(tmp_path: Path) 
     collect(src, 4, seed=1, workers=1, progress=False, noise=NoiseInjection((3e-4,) * 3, episodes=0.5))
     out = tmp_path / "ds"
     assert main(["export-dataset", "--data", str(src), "--format", "lerobot", "--out", str(out), "--no-progress"]) == 0
+    assert _info(out)["pih"]["repo_id"] == "local/ds"  # without --repo-id: local/<out name>, as the README loads it
+    assert "# local/ds" in (out / "README.md").read_text().splitlines()  # the dataset card's title
     feature = _info(out)["features"]["executed_action"]
     assert feature == {"dtype": "float32", "shape": [3], "names": ["dx", "dy", "dz"]}
     assert list(_info(out)["features"]).index("executed_action") == list(_info(out)["features"]).index("action") + 1

@@ -164,6 +164,17 @@ def test_every_drawn_quantity_stays_in_its_documented_range() -> None:
     assert 1.05 < max(seen["balance"]) <= wb[1] / wb[0] + 1e-9  # the channels are balanced apart
 
 
+def test_the_ranges_are_the_documented_ones() -> None:
+    """The README's domain randomisation, written out: platform blue shifted by up to 0.08 per
+    channel, key light tilted by up to 25 deg, light x0.6 to x1.3, camera mount up to 2 mm per axis
+    and 1.5 deg, exposure x0.8 to x1.25, white balance 1 +- 0.08, pixel noise std 1 to 4 levels
+    (the range test above holds the draws to RANGES, not RANGES to these)."""
+    r = RANGES
+    assert (r.platform_rgb_jitter, r.light_tilt_deg, r.light_gain) == (0.08, 25.0, (0.6, 1.3))
+    assert (r.mount_shift, r.mount_turn_deg) == (0.002, 1.5)
+    assert (r.exposure, r.white_balance, r.pixel_noise) == ((0.8, 1.25), 0.08, (1.0, 4.0))
+
+
 def test_camera_effects_saturate_instead_of_wrapping() -> None:
     """Gains and noise are clipped to 0..255 before the uint8 cast: a black frame stays dark under
     negative noise and a white one reads min(255, 255 x gain), never wrapped round."""

@@ -23,8 +23,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     p.add_argument("--preset", default="paper", help="smoke, quick, paper or thorough (default paper)")
     p.add_argument("--out", type=Path, default=Path("results"), help="study folder (default results/)")
-    p.add_argument("--seeds", type=int, default=None, help="training seeds per network (default 1)")
-    p.add_argument("--episodes", type=int, default=None, help="insertions per network and protocol (paper: 20)")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="training seeds per network (default: the preset's; 1, or 3 in thorough)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="insertions per network and protocol (default: the preset's; paper 20, thorough 50)")
     p.add_argument("--epochs", type=int, default=None,
                    help="training epochs of each controller (paper and thorough: 100; the EEf keeps its own); "
                         "changes every result, so use its own --out folder")
