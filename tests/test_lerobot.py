@@ -312,6 +312,79 @@ def test_episodes_spread_over_files_and_chunks_round_trip(demos: Path, tmp_path:
     assert content_hash(back) == content_hash(demos)
 
 
+def _file_of_each(sizes: list[int], limit: int) -> list[int]:
+    """File number of each episode under the documented rule: a new file starts before an episode
+    once the current one holds ``limit`` bytes (so a file exceeds it by at most one episode)."""
+    number, held, out = -1, limit, []
+    for size in sizes:
+        if held >= limit:
+            number, held = number + 1, 0
+        out.append(number)
+        held += size
+    return out
+
+
+def _clip_bytes(exported: Path, rows: list[dict]) -> list[int]:
+    """Encoded bytes of each episode's frames in the one-file export (its packets by presentation time)."""
+    with av.open(str(exported / VIDEO_PATH.format(video_key=WRIST, chunk_index=0, file_index=0))) as container:
+        packets = [(float(p.pts * p.time_base), p.size) for p in container.demux(video=0) if p.pts is not None]
+    return [sum(size for time, size in packets if row[VIDEO_COLUMNS[2]] - 1e-4 <= time < row[VIDEO_COLUMNS[3]] - 1e-4)
+            for row in rows]
+
+
+def test_a_data_file_ends_exactly_at_its_limit_and_chunks_hold_chunks_size_files(demos: Path, exported: Path,
+                                                                                 source: dict, tmp_path: Path) -> None:
+    """Several episodes to a file, two files to a chunk. A data file's size is its Arrow bytes: by
+    hand 96 a frame (12 float32 values, phase, four int64 indices, reward, timestamp) plus the packed
+    done bits. At a limit of episodes 0 and 1 together, episode 2 starts file 1 (``>`` for ``>=``
+    keeps it in file 0; so does counting only the last episode's bytes); one byte more and it joins
+    file 0 (catches MB read as 10^6 bytes). info.json names the limits; every frame is where its
+    episode row says, and the import gives the demonstration file back."""
+    from pih.data.lerobot.reader import import_lerobot
+    from pih.data.lerobot.writer import MB, FileLimits, export_lerobot
+
+    lengths = [source["episodes"][row["pih/demo"]].num_samples for row in _episodes(exported)]
+    sizes = [t * (4 * (3 + 6 + 3) + 8 + 4 + 4 + 8 * 4) + -(-t // 8) for t in lengths]
+    for limit, episode_2 in ((sizes[0] + sizes[1], 1), (sizes[0] + sizes[1] + 1, 0)):
+        out = tmp_path / f"ds-{limit}"
+        export_lerobot(demos, out, limits=FileLimits(data_mb=limit / MB, chunks_size=2), progress=False)
+        numbers, rows = _file_of_each(sizes, limit), _episodes(out)
+        assert numbers[:3] == [0, 0, episode_2] and len(set(numbers)) > 2  # a second chunk too
+        assert [(r["data/chunk_index"], r["data/file_index"]) for r in rows] == [divmod(n, 2) for n in numbers]
+        assert sorted(str(p.relative_to(out)) for p in (out / "data").rglob("*.parquet")) == [
+            DATA_PATH.format(chunk_index=c, file_index=f) for c, f in sorted({divmod(n, 2) for n in numbers})]
+        for number in set(numbers):
+            frames = pq.read_table(out / DATA_PATH.format(chunk_index=number // 2, file_index=number % 2))
+            assert frames["index"].to_pylist() == [i for r, n in zip(rows, numbers) if n == number
+                                                   for i in range(r["dataset_from_index"], r["dataset_to_index"])]
+        info = _info(out)
+        assert (info["chunks_size"], info["data_files_size_in_mb"]) == (2, limit / MB)
+    import_lerobot(out, tmp_path / "back.hdf5", progress=False)
+    assert content_hash(tmp_path / "back.hdf5") == content_hash(demos)
+
+
+def test_a_video_file_takes_episodes_until_it_holds_its_limit(demos: Path, exported: Path, tmp_path: Path) -> None:
+    """A video limit of about 2.5 episodes' encoded bytes (read from the one-file export): episodes
+    0-2 back to back in file 0, then 3 and 4 back to back in file 1 (a byte count not reset at a new
+    file leaves every later episode in a file of its own); the encoder's lag of a frame or two
+    cannot move these boundaries. info.json names the limit; the import gives the file back."""
+    from pih.data.lerobot.reader import import_lerobot
+    from pih.data.lerobot.writer import MB, FileLimits, export_lerobot
+
+    clips = _clip_bytes(exported, _episodes(exported))
+    limit = clips[0] + clips[1] + clips[2] // 2
+    assert max(clips) < limit * 0.7  # one episode alone never fills a file
+    out = tmp_path / "ds"
+    export_lerobot(demos, out, limits=FileLimits(video_mb=limit / MB), progress=False)
+    rows = _episodes(out)
+    starts = [0, rows[0]["length"], rows[0]["length"] + rows[1]["length"], 0, rows[3]["length"]]
+    assert [(r[VIDEO_COLUMNS[0]], r[VIDEO_COLUMNS[1]]) for r in rows[:5]] == [(0, 0)] * 3 + [(0, 1)] * 2
+    assert [r[VIDEO_COLUMNS[2]] for r in rows[:5]] == pytest.approx([s / FPS for s in starts], abs=1e-12)
+    assert _info(out)["video_files_size_in_mb"] == limit / MB
+    import_lerobot(out, tmp_path / "back.hdf5", progress=False)
+    assert content_hash(tmp_path / "back.hdf5") == content_hash(demos)
+
+
 # ------------------------------------------------------------------ a dataset pih did not write
 LENGTHS = (4, 6, 5, 3, 7)
 SIZE = 32

@@ -310,3 +310,71 @@ def test_a_task_is_schedulable_only_where_one_live_node_has_it_whole() -> None:
         executors.check_schedulable("features", {"CPU": 2}, nodes)
     with pytest.raises(PihError, match=r"needs CPU=1 .*\(largest: 0 CPU, 0 live node\(s\)\)"):
         executors.check_schedulable("collect", {"CPU": 1}, nodes[2:])
+
+
+@pytest.fixture()
+def threads_kind():
+    """A task kind that records the cores it was handed and the thread count its body ran under."""
+    seen: dict[str, tuple[int, str | None]] = {}
+
+    def run(ctx: tasks.Context) -> dict:
+        seen[ctx.run.task.name] = (ctx.cores, os.environ.get("OMP_NUM_THREADS"))
+        return {}
+
+    tasks.KINDS["threads"] = run
+    yield seen
+    del tasks.KINDS["threads"]
+
+
+def test_an_exclusive_task_runs_on_every_workers_core_and_the_others_on_one(
+        tmp_path: Path, threads_kind, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With 3 workers run_plan hands an exclusive task (features) 3 cores and a training 1, execute
+    runs each body under that thread count, logs it, and then puts the environment back. Catches
+    run_plan sizing every task as a non-exclusive one and execute dropping its thread_limit."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    g = tasks.Graph()
+    g.add(tasks.Task("features", "threads", {}, output="out/features", exclusive=True))
+    g.add(tasks.Task("train", "threads", {}, ("features",), output="out/train"))
+    executors.run_plan(tmp_path, tasks.plan(tmp_path, g), InlineBackend(), workers=3)
+    assert threads_kind == {"features": (3, "3"), "train": (1, "1")}
+    assert os.environ["OMP_NUM_THREADS"] == "7"
+    starts = [(e["task"], e["cores"]) for e in tasks.Store(tmp_path).events() if e["event"] == "start"]
+    assert starts == [("features", 3), ("train", 1)]
+
+
+def _weights_task(tmp_path: Path) -> tuple[Path, tasks.Plan, str]:
+    """A real, cheap exclusive task (copy a weights file into the study, checked by its SHA-256):
+    the study root, its plan and the file's hash."""
+    import hashlib
+
+    source = tmp_path / "weights.pth"
+    source.write_bytes(b"encoder weights")
+    sha = hashlib.sha256(b"encoder weights").hexdigest()
+    g = tasks.Graph()
+    g.add(tasks.Task("weights", "weights", {"spec": "x", "sha256": sha}, output="encoders/x.pth", exclusive=True,
+                     meta={"source": str(source)}))
+    root = tmp_path / "study"
+    return root, tasks.plan(root, g), sha
+
+
+def test_a_ray_task_asks_for_and_runs_on_at_most_the_largest_nodes_cpus(tmp_path: Path) -> None:
+    """On a local 1-CPU Ray instance an exclusive task handed 3 cores (``--workers 3``) runs as a Ray
+    task on 1 CPU and with 1 thread, the cores Ray gave it: telling the task the 3 it asked for
+    oversubscribes the node, and asking Ray for 3 leaves it pending forever. The width without
+    ``--workers`` is the cluster's CPUs."""
+    ray = pytest.importorskip("ray")
+    root, p, sha = _weights_task(tmp_path)
+    executor = executors.RayExecutor(1)
+    try:
+        assert (executor.node_cpus, executor.cluster_cpus) == (1, 1)
+        assert (executor.width(None, 8), executor.width(3, 8)) == (1, 3)
+        handle = executor.submit(tasks.task_run(root, p, "weights", cores=3))
+        assert ray.wait([handle], timeout=120)[0], "the task never started: it asked Ray for more CPUs than a node has"
+        [(_, marker, error)] = executor.wait_any([handle])
+    finally:
+        executor.close()
+    assert error is None and marker["executor"] == "ray" and marker["node"].startswith("ray:")
+    assert marker["result"] == {"path": str(root / "encoders/x.pth"), "sha256": sha}
+    assert (root / "encoders/x.pth").read_bytes() == b"encoder weights"
+    starts = [e["cores"] for e in tasks.Store(root).events() if e["event"] == "start"]
+    assert starts == [1]
