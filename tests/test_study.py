@@ -357,18 +357,26 @@ def _weights_task(tmp_path: Path) -> tuple[Path, tasks.Plan, str]:
     return root, tasks.plan(root, g), sha
 
 
-def test_a_ray_task_asks_for_and_runs_on_at_most_the_largest_nodes_cpus(tmp_path: Path) -> None:
+def test_a_ray_task_asks_for_and_runs_on_at_most_the_largest_nodes_cpus(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """On a local 1-CPU Ray instance an exclusive task handed 3 cores (``--workers 3``) runs as a Ray
     task on 1 CPU and with 1 thread, the cores Ray gave it: telling the task the 3 it asked for
     oversubscribes the node, and asking Ray for 3 leaves it pending forever. The width without
-    ``--workers`` is the cluster's CPUs."""
+    ``--workers`` is the cluster's CPUs. A 4-CPU node seen at the start that has left by the time
+    the task is submitted no longer counts (sizing by the start's largest node refuses the task)."""
     ray = pytest.importorskip("ray")
     root, p, sha = _weights_task(tmp_path)
+    big = {"NodeID": "gone", "Alive": True, "Resources": {"CPU": 4.0}}
     executor = executors.RayExecutor(1)
     try:
         assert (executor.node_cpus, executor.cluster_cpus) == (1, 1)
         assert (executor.width(None, 8), executor.width(3, 8)) == (1, 3)
-        handle = executor.submit(tasks.task_run(root, p, "weights", cores=3))
+        real_nodes = ray.nodes
+        monkeypatch.setattr(ray, "nodes", lambda: [*real_nodes(), big])
+        started = executors.RayExecutor(1)  # joins the running instance, as if the 4-CPU node were in it
+        assert (started.node_cpus, started.cluster_cpus) == (4, 5)
+        monkeypatch.setattr(ray, "nodes", lambda: [*real_nodes(), {**big, "Alive": False}])  # the node left
+        handle = started.submit(tasks.task_run(root, p, "weights", cores=3))
         assert ray.wait([handle], timeout=120)[0], "the task never started: it asked Ray for more CPUs than a node has"
         [(_, marker, error)] = executor.wait_any([handle])
     finally:

@@ -195,20 +195,24 @@ class RayExecutor:
         if self._started:
             ray.init(**_ray_init_args(workers, address))
         self._remote = ray.remote(max_retries=0)(execute)
-        nodes = ray.nodes()
-        self.node_cpus = largest_node_cpus(nodes)
-        """CPUs of the cluster's largest live node: an exclusive task asks for at most that many
-        (asking for more than any node has leaves a Ray task pending forever, without an error)."""
-        self.cluster_cpus = sum(node_cpus(n) for n in nodes if n.get("Alive", True))
+        self.cluster_cpus = sum(node_cpus(n) for n in ray.nodes() if n.get("Alive", True))
         """CPUs of every live node together: the study's parallel width unless ``--workers`` sets it."""
 
     def width(self, requested: int | None, default: int) -> int:
         """Tasks run at once: ``requested``, else the cluster's CPUs (a local instance: ``default``)."""
         return requested or self.cluster_cpus or default
 
+    @property
+    def node_cpus(self) -> int:
+        """CPUs of the cluster's largest live node now: an exclusive task asks for at most that many
+        (asking for more than any node has leaves a Ray task pending forever, without an error).
+        Read at each submit, so a large node that has left since the start no longer counts."""
+        return largest_node_cpus(self._ray.nodes())
+
     def submit(self, run: TaskRun) -> Any:
-        cores = max(1, min(run.cores, self.node_cpus or run.cores))
-        check_schedulable(run.task.name, {"CPU": cores}, self._ray.nodes())
+        nodes = self._ray.nodes()
+        cores = max(1, min(run.cores, largest_node_cpus(nodes) or run.cores))
+        check_schedulable(run.task.name, {"CPU": cores}, nodes)
         return self._remote.options(num_cpus=cores).remote(replace(run, executor="ray", cores=cores))
 
     def wait_any(self, handles: list[Any]) -> list[tuple[Any, dict | None, BaseException | None]]:
