@@ -12,6 +12,7 @@ from safetensors import safe_open
 
 from pih.cli import main
 from pih.errors import PihError
+from pih.policies.encoder_store import EncoderRef
 from pih.policies.policy import Policy
 from pih.train import TrainConfig, train
 
@@ -94,6 +95,16 @@ def test_an_altered_encoder_file_is_refused(shared: dict[str, Path], tmp_path: P
     encoder.write_bytes(bytes(data))
     with pytest.raises(PihError, match="altered"):
         Policy.load(root / "runs" / "resnet")
+
+
+@pytest.mark.parametrize("sha", ["ab" * 31 + "a", "ab" * 32 + "a", "g" * 64, "../" + "a" * 61, None])
+def test_an_encoder_reference_that_is_not_a_hex_sha256_is_refused_naming_it(sha: str | None) -> None:
+    """config.json's encoder ``sha256`` names the store's file, so it must be 64 hex digits: a truncated,
+    overlong, non-hex or path-like value (or none) is a PihError that quotes it, before any file is looked
+    for. Catches the length check (63, 65 digits) or the hex check (``g``, ``../``) dropped."""
+    with pytest.raises(PihError, match="not a hex SHA-256") as caught:
+        EncoderRef.from_dict({"file": f"{sha}.safetensors", "sha256": sha, "store": "."})
+    assert repr(str(sha)) in str(caught.value)
 
 
 def test_export_writes_one_self_contained_onnx_file(shared: dict[str, Path], tmp_path: Path) -> None:

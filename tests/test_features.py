@@ -320,6 +320,32 @@ def test_the_feature_pass_encodes_the_masked_demos_only(demos: Path, tmp_path: P
         torch.testing.assert_close(got[names[0]], encoder(torch.from_numpy(images)), rtol=1e-4, atol=1e-5)
 
 
+def test_each_demo_gets_its_own_rows_features_at_any_batch_size(demos: Path) -> None:
+    """A demo's features are its own images' in order whatever the batching: batch 5 with demo k cut to 6 - k
+    rows (no two lengths match) yields whole demos alone, then several demos mid-pass (4 + 3) and a last partial
+    batch of several (2 + 1); batch 1000 is one batch larger than all the data. Catches a batch's rows handed
+    to the wrong demos (owners out of order, the offset not advanced), a row dropped or repeated at a boundary,
+    and the last partial batch lost; at batch 7 every demo of the file fills a batch alone, so none showed."""
+    from pih.policies.encoders import inference_encoder
+
+    encoder = resolve_encoder_weights("random").build()
+    with open_demos(demos) as f:
+        names = f.demos[:6]
+        cut = {name: 6 - k for k, name in enumerate(names)}
+        images = {name: f.array(name, "image")[:cut[name]] for name in names}
+    assert len(set(cut.values())) == len(names) == 6 and all(len(images[n]) == cut[n] for n in names)
+    fn = inference_encoder(encoder, images[names[0]].shape[1:])[0]  # traced once for both passes
+    with torch.no_grad():
+        expected = {name: encoder(torch.from_numpy(images[name])) for name in names}
+    for batch_size in (5, 1000):
+        got = features.compute_image_features(demos, encoder, progress=False, batch_size=batch_size, names=names,
+                                              transform=lambda name, x: x[:cut[name]], inference=fn)
+        assert sorted(got) == sorted(names), batch_size
+        for name in names:
+            torch.testing.assert_close(got[name], expected[name], rtol=1e-4, atol=1e-5,
+                                       msg=lambda m, b=batch_size, n=name: f"batch {b}, {n}: {m}")
+
+
 def test_an_aggregate_reuses_its_base_features_and_encodes_only_its_new_demos(demos: Path, tmp_path: Path,
                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """``extended_image_features(base, path)``: the base's cached features for its demos, only the demos new in

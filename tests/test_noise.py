@@ -12,6 +12,7 @@ from pih.cli import main
 from pih.data.demos import collect
 from pih.data.hdf5 import content_hash, load_split, open_demos
 from pih.data.noise import EpisodeNoise, NoiseInjection
+from pih.data.schema import demo_index
 from pih.errors import PihError
 from pih.expert import ExpertConfig, ScriptedExpert
 
@@ -99,6 +100,28 @@ def test_a_fraction_of_episodes_is_noisy_the_same_at_any_worker_count(tmp_path: 
         noisy = [demos.episode(n).executed_actions is not None for n in demos.demos]
     assert 0 < sum(noisy) < len(noisy)
     assert sum(noisy) == sum(EpisodeNoise(noise, 5, i).noisy for i in range(8))
+
+
+def test_each_episode_executes_the_noise_of_its_own_stream(tmp_path: Path) -> None:
+    """Episode i of a collection seeded s is noisy or clean as ``EpisodeNoise(noise, s, i)`` says, and a noisy
+    one executes exactly that stream's perturbation of each label: unperturbed steps at the label, the others
+    label plus noise, clipped. Catches the runner seeding an episode's noise with another seed or index (index
+    + 1 kept the count of noisy episodes that the worker-count test compares)."""
+    noise = NoiseInjection(SIGMA, episodes=0.5, steps=0.5)
+    out = collect(tmp_path / "d.hdf5", 5, seed=3, workers=1, progress=False, noise=noise).out
+    with open_demos(out) as demos:
+        max_step = demos.env_config.max_step
+        episodes = {demo_index(n): demos.episode(n) for n in demos.demos}
+    streams = {i: EpisodeNoise(noise, 3, i) for i in episodes}
+    noisy = {i for i, stream in streams.items() if stream.noisy}
+    assert sorted(episodes) == list(range(5)) and 0 < len(noisy) < 5
+    assert {i for i, e in episodes.items() if e.executed_actions is not None} == noisy
+    for i in sorted(noisy):
+        e = episodes[i]
+        want = np.stack([streams[i].perturb(label, max_step) for label in e.actions])
+        np.testing.assert_array_equal(e.executed_actions, want, err_msg=f"episode {i}")
+        clean_steps = np.all(want == e.actions, axis=1)
+        assert 0 < clean_steps.sum() < len(clean_steps), "half the steps are perturbed, not none or all"
 
 
 def test_noise_of_a_step_fraction_perturbs_only_those_steps() -> None:
