@@ -97,14 +97,24 @@ def test_an_altered_encoder_file_is_refused(shared: dict[str, Path], tmp_path: P
         Policy.load(root / "runs" / "resnet")
 
 
-@pytest.mark.parametrize("sha", ["ab" * 31 + "a", "ab" * 32 + "a", "g" * 64, "../" + "a" * 61, None])
-def test_an_encoder_reference_that_is_not_a_hex_sha256_is_refused_naming_it(sha: str | None) -> None:
-    """config.json's encoder ``sha256`` names the store's file, so it must be 64 hex digits: a truncated,
-    overlong, non-hex or path-like value (or none) is a PihError that quotes it, before any file is looked
-    for. Catches the length check (63, 65 digits) or the hex check (``g``, ``../``) dropped."""
+@pytest.mark.parametrize("sha", ["ab" * 31 + "a", "ab" * 32 + "a", "g" * 64, "../" + "a" * 61, None, int("1" * 64)])
+def test_an_encoder_reference_that_is_not_a_hex_sha256_is_refused_naming_it(sha: str | int | None) -> None:
+    """config.json's encoder ``sha256`` names the store's file, so it must be a string of 64 hex digits: a
+    truncated, overlong, non-hex or path-like value, none, or a 64-digit number is a PihError that quotes it,
+    before any file is looked for. Catches the length check (63, 65 digits), the hex check (``g``, ``../``) or
+    the type check (a number that reads as 64 digits) dropped."""
     with pytest.raises(PihError, match="not a hex SHA-256") as caught:
         EncoderRef.from_dict({"file": f"{sha}.safetensors", "sha256": sha, "store": "."})
-    assert repr(str(sha)) in str(caught.value)
+    assert repr(sha) in str(caught.value)
+
+
+@pytest.mark.parametrize("store", [None, "", 3])
+def test_an_encoder_reference_whose_store_is_not_a_path_is_refused_naming_it(store: object) -> None:
+    """The ``store`` folder must be a non-empty path string; ``null`` is not the folder ``None``."""
+    with pytest.raises(PihError, match="not a folder path") as caught:
+        EncoderRef.from_dict({"sha256": "ab" * 32, "store": store})
+    assert repr(store) in str(caught.value)
+    assert EncoderRef.from_dict({"sha256": "ab" * 32}).store == "."  # absent: the run folder itself
 
 
 def test_export_writes_one_self_contained_onnx_file(shared: dict[str, Path], tmp_path: Path) -> None:

@@ -55,10 +55,12 @@ class EncoderRef:
         """The reference in a config's ``encoder`` block; None for a checkpoint that holds its encoder."""
         if not isinstance(d, dict) or "sha256" not in d:
             return None
-        sha = str(d["sha256"])
-        if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        sha, store = d["sha256"], d.get("store", ".")
+        if not isinstance(sha, str) or len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
             raise PihError(f"encoder sha256 {sha!r} in the checkpoint config is not a hex SHA-256")
-        return cls(sha, str(d.get("store", ".")))
+        if not isinstance(store, str) or not store:
+            raise PihError(f"encoder store {store!r} in the checkpoint config is not a folder path")
+        return cls(sha, store)
 
 
 def store_encoder(encoder: ImageEncoder, store: Path, run_dir: Path) -> EncoderRef:
