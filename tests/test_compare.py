@@ -84,6 +84,27 @@ def test_the_change_is_b_minus_a_cell_by_cell_and_pooled(tmp_path: Path) -> None
     assert comparison_json(c)["pooled"]["b_minus_a"]["a_only"] == gained
 
 
+def test_questions_that_share_a_label_are_compared_each_on_its_own(tmp_path: Path) -> None:
+    """The confounder rows ask the same label of several variants' networks (``horizon [enc-ssl]``,
+    ``horizon [select-1step]``): each is its own verdict, so a move in one is not hidden by the other
+    (keyed by the label alone, the last answer stood for all of them)."""
+    from pih.study.compare import comparison_markdown
+
+    label = "K = 2 vs K = 1, x.1, x.4, x.7"
+    def answers(ssl: str, select: str) -> list[dict]:
+        return [{"question": f"horizon [{tag}]", "label": label, "scope": "confounder", "verdict": v}
+                for tag, v in (("enc-ssl", ssl), ("select-1step", select))]
+    a_root, b_root = _study(tmp_path / "a", _rng_outcomes(5)), _study(tmp_path / "b", _rng_outcomes(5))
+    for root, given in ((a_root, answers("supported", "undecided")), (b_root, answers("undecided", "undecided"))):
+        doc = json.loads((root / "results.json").read_text())
+        (root / "results.json").write_text(json.dumps({**doc, "answers": given}))
+    c = compare_studies(load_study(a_root), load_study(b_root), resamples=100)
+    assert [(v.question, v.label, v.move) for v in c.verdicts] == [
+        ("horizon [enc-ssl]", label, "vanishes"), ("horizon [select-1step]", label, "undecided in both")]
+    assert c.line().endswith("1 of 2 verdicts moved")
+    assert f"| horizon [enc-ssl] | {label} | confounder | supported | undecided | vanishes |" in comparison_markdown(c)
+
+
 def test_only_the_training_seeds_both_ran_are_paired(tmp_path: Path) -> None:
     a_out = _rng_outcomes(2, seeds=(0, 1, 2))
     b_out = {k: v for k, v in a_out.items() if k[2] == 0}

@@ -41,8 +41,10 @@ class StudyResults:
     """Cell -> training seed -> the evaluation's episodes in episode order (``seed``, ``outcome``)."""
     test_loss: dict[str, dict[int, float]]
     """Row ID -> training seed -> 1-step test loss, mm^2."""
-    verdicts: dict[str, dict[str, Any]]
-    """Question label -> the study's answer (``verdict``, ``effect``, ``ci95``, ``scope``)."""
+    verdicts: dict[tuple[str, str], dict[str, Any]]
+    """(question, label) -> the study's answer (``verdict``, ``effect``, ``ci95``, ``scope``). The
+    label alone is not a key: the confounder rows ask one label ("K = 2 vs K = 1, x.1, x.4, x.7")
+    of each variant's networks, ``horizon [enc-random]``, ``horizon [enc-ssl]`` and so on."""
     wall_s: float | None
 
 
@@ -64,7 +66,7 @@ def load_study(folder: Path) -> StudyResults:
             losses.setdefault(row, {})[seed] = float(loss)
     for row, record in (doc.get("reference") or {}).items():
         episodes.setdefault((str(row), str(record.get("hole", "random"))), {})[0] = _episodes(record)
-    verdicts = {str(a["label"]): a for a in doc.get("answers") or []}
+    verdicts = {(str(a.get("question", "")), str(a["label"])): a for a in doc.get("answers") or []}
     return StudyResults(folder, dict(doc.get("settings") or {}), episodes, losses, verdicts,
                         (doc.get("timing") or {}).get("wall_s"))
 
@@ -106,6 +108,8 @@ def protocol_of(row: str) -> str:
 class VerdictMove:
     """One question's verdict in each study and how it moved from A to B."""
 
+    question: str
+    """The topic and, for a confounder's rows, whose networks (``horizon [enc-random]``)."""
     label: str
     scope: str
     a: str
@@ -191,9 +195,9 @@ def compare_studies(a: StudyResults, b: StudyResults, resamples: int = stats.RES
     if pooled_cells:
         pooled = stats.paired_effect(np.stack([arrays[c][0] for c in pooled_cells]),
                                      np.stack([arrays[c][1] for c in pooled_cells]), resamples)
-    moves = [VerdictMove(label, str(va.get("scope", "")), str(va["verdict"]), str(b.verdicts[label]["verdict"]),
-                         movement(str(va["verdict"]), str(b.verdicts[label]["verdict"])))
-             for label, va in a.verdicts.items() if label in b.verdicts]
+    moves = [VerdictMove(key[0], key[1], str(va.get("scope", "")), str(va["verdict"]), str(b.verdicts[key]["verdict"]),
+                         movement(str(va["verdict"]), str(b.verdicts[key]["verdict"])))
+             for key, va in a.verdicts.items() if key in b.verdicts]
     return StudyComparison(a, b, changed, cells, unpaired, pooled, tuple(c[0] for c in pooled_cells), moves)
 
 
@@ -230,8 +234,8 @@ def comparison_markdown(c: StudyComparison) -> str:
                    f"{e.b_full:.0f} | {e.a_full:.0f} | {e.effect:+.1f} [{e.low:+.1f}, {e.high:+.1f}] | "
                    f"{e.a_only} / {e.b_only} | {e.p_exact:.2g} | {_loss_cell(x)} |")
     if c.verdicts:
-        out += ["", "| Question | Scope | Verdict in A | Verdict in B | Move |", "|---|---|---|---|---|"]
-        out += [f"| {v.label} | {v.scope} | {v.a} | {v.b} | {v.move} |" for v in c.verdicts]
+        out += ["", "| Topic | Question | Scope | Verdict in A | Verdict in B | Move |", "|---|---|---|---|---|---|"]
+        out += [f"| {v.question} | {v.label} | {v.scope} | {v.a} | {v.b} | {v.move} |" for v in c.verdicts]
     if c.unpaired:
         out += ["", "Not paired (left out): " + "; ".join(c.unpaired)]
     return "\n".join(out) + "\n"
