@@ -49,6 +49,18 @@ def real_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def cli_help() -> dict[str, dict[str, str]]:
+    """Every ``pih`` command's option help as ``--help`` prints it, ``cli_help[command][dest]``
+    (whitespace collapsed): for tests that hold a default or range the help states to the code's."""
+    import argparse
+
+    from pih.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return {name: {a.dest: " ".join(a.help.split()) for a in p._actions if a.help} for name, p in sub.choices.items()}
+
+
 @pytest.fixture
 def ordinary_file_mode() -> int:
     """The permission bits of a file the user writes (0o666 less the umask): what an artefact

@@ -103,6 +103,17 @@ def _file(inputs: Inputs, name: str, text: str) -> str:
     return str(path)
 
 
+def _folder(inputs: Inputs, name: str) -> str:
+    path = inputs.tmp / name
+    path.mkdir()
+    return str(path)
+
+
+def _dagger(*extra: str) -> Callable[[Inputs], list[str]]:
+    return lambda i: ["dagger", "--data", str(i.demos), "--controller", "eef", "--epochs", "1", "--rounds", "1",
+                      "--episodes", "1", "--workers", "1", "--quiet", "--out", str(i.tmp / "dag"), *extra]
+
+
 NO_GL = {"MUJOCO_GL": "no-such-backend"}
 
 # id: (argv builder, text the one line must contain, environment of a subprocess or None: in process)
@@ -117,6 +128,16 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     # checkpoints
     "checkpoint-missing-eval": (lambda i: ["eval", "--checkpoint", str(i.tmp / "nope"), "--no-progress"],
                                 "does not exist", None),
+    "checkpoint-is-a-file-eval": (lambda i: ["eval", "--checkpoint", _file(i, "run.txt", "x"), "--no-progress"],
+                                  "run.txt is a file; pass a run folder written by `pih train`", None),
+    "onnx-is-a-folder-eval": (lambda i: ["eval", "--onnx", _folder(i, "policies"), "--no-progress"],
+                              "policies is a folder; pass the .onnx file written by `pih export`", None),
+    "closed-loop-with-fp32-export": (lambda i: ["export", "--checkpoint", str(i.checkpoint), "--out",
+                                                str(i.tmp / "policy.onnx"), "--closed-loop", "10"],
+                                     "--closed-loop checks an int8 file against fp32", None),
+    "calibration-with-fp32-export": (lambda i: ["export", "--checkpoint", str(i.checkpoint), "--out",
+                                                str(i.tmp / "policy.onnx"), "--calibration-data", str(i.demos)],
+                                     "--calibration-data calibrates an int8 export", None),
     "checkpoint-missing-export": (lambda i: ["export", "--checkpoint", str(i.tmp / "nope"), "--out",
                                              str(i.tmp / "policy.onnx")], "does not exist", None),
     "checkpoint-missing-eef": (_train("{i.demos}", "--horizon", "2", "--eef", "{nope}"),
@@ -176,8 +197,39 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
                                  "chunk exec and chunk decay need chunk > 1", None),
     "chunk-decay-with-receding": (_train("{i.demos}", "--chunk", "3", "--chunk-exec", "receding", "--chunk-decay", "1"),
                                   "receding horizon takes none", None),
+    "augment-pad-without-augment": (_train("{i.demos}", "--augment-pad", "8"),
+                                    "augment copies and augment pad need augment shift", None),
     "chunk-with-horizon-2": (_train("{i.demos}", "--horizon", "2", "--chunk", "3"),
                              "chunk 3 with horizon 2 is refused: a chunked head predicts its own window", None),
+    "out-is-a-file-train": (lambda i: _train("{i.demos}", "--out", _file(i, "run", "keep me"))(i),
+                            "is a file, not a folder", None),
+    "unknown-encoder-weights": (_train("{i.demos}", "--encoder-weights", "simm"),
+                                "--encoder-weights 'simm': no such file; use one of sim, ssl, imagenet, random", None),
+    "out-is-a-folder-export": (lambda i: ["export", "--checkpoint", str(i.checkpoint), "--out", _folder(i, "onnx")],
+                               "is a folder; give the path of the .onnx file to write", None),
+    "beta-decay-above-1-dagger": (_dagger("--beta-decay", "1.5"), "beta decay must be in [0, 1]", None),
+    # these once ended in a traceback and exit status 1 (a CLI review, 2026-12-18)
+    "negative-seed-eval": (_eval("--seed", "-1"), "seed must be >= 0, got -1", None),
+    "json-is-a-folder-eval": (lambda i: _eval("--json", _folder(i, "records"), "--force")(i),
+                              "records is a folder; give a file name", None),
+    "video-is-a-file-eval": (lambda i: _eval("--video", _file(i, "not-a-folder", "x"))(i),
+                             "not-a-folder is a file, not a folder", None),
+    "encoder-store-is-a-file-train": (lambda i: _train("{i.demos}", "--encoder-store",
+                                                       _file(i, "not-a-folder", "x"))(i),
+                                      "not-a-folder is a file, not a folder", None),
+    "infinite-lr-train": (_train("{i.demos}", "--lr", "inf", controller="eef"),
+                          "learning rate must be a finite number > 0", None),
+    "out-is-a-file-dagger": (lambda i: _dagger("--out", _file(i, "not-a-folder", "x"))(i),
+                             "not-a-folder is a file, not a folder", None),
+    "negative-workers-dagger": (_dagger("--workers", "-1"), "--workers must be >= 1, got -1", None),
+    "zero-workers-dagger": (_dagger("--workers", "0"), "--workers must be >= 1, got 0", None),
+    "negative-rollout-seed-dagger": (_dagger("--rollout-seed", "-1"), "rollout seed must be >= 0, got -1", None),
+    "out-is-a-file-sweep": (lambda i: ["sweep", "--conditions", "ideal,noise", "--preset", "smoke", "--no-progress",
+                                       "--out", _file(i, "not-a-folder", "x")], "not-a-folder is a file, not a folder",
+                            None),
+    "out-below-a-file-export": (lambda i: ["export", "--checkpoint", str(i.checkpoint), "--out",
+                                           _file(i, "not-a-folder", "x") + "/policy.onnx"],
+                                "not-a-folder is a file, not a folder", None),
     # no working OpenGL backend (a process of its own: the backend is chosen when pih is imported)
     "no-opengl-collect": (lambda i: ["collect", "--episodes", "2", "--workers", "1", "--out", str(i.tmp / "d.hdf5"),
                                      "--no-progress"], "no working OpenGL backend", NO_GL),

@@ -256,6 +256,24 @@ def test_cli_collects_with_the_hole_randomised(tmp_path: Path, capsys: pytest.Ca
         assert np.abs(e.ee[-1][:2] - e.hole_position[:2]).max() < 0.001, "it ends in its own hole"
 
 
+def test_cli_defaults_are_the_ones_its_help_states(cli_help: dict) -> None:
+    """``pih collect`` without options: 1000 episodes (the paper's) into data/demos.hdf5, hole fixed, the
+    scripted expert, ideal conditions, every episode and step noisy ("default 1"), as its help says (catches
+    a default changed without its help)."""
+    from pih.cli import build_parser
+    from pih.data.noise import NoiseInjection
+
+    args = build_parser().parse_args(["collect"])
+    assert (args.episodes, args.out, args.hole, args.expert, args.conditions) == \
+        (1000, Path("data/demos.hdf5"), "fixed", "scripted", "ideal")
+    noise = NoiseInjection.from_cli(args.noise)
+    assert (noise.episodes, noise.steps) == (1, 1) and (args.noise_episodes, args.noise_steps) == (None, None)
+    help_ = cli_help["collect"]
+    assert f"(default {args.episodes}," in help_["episodes"] and f"(default {args.out})" in help_["out"]
+    assert "fixed (training location, default)" in help_["hole"] and "demonstrator (default)" in help_["expert"]
+    assert "(default 1)" in help_["noise_episodes"] and "(default 1)" in help_["noise_steps"]
+
+
 @pytest.mark.parametrize("kind", sorted(BAD))
 @pytest.mark.parametrize("flag", [[], ["--resume"]])
 def test_cli_refuses_bad_existing_file_in_one_line(kind: str, flag: list[str], reference: Path, tmp_path: Path,

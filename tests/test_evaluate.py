@@ -282,6 +282,24 @@ def test_cli_passes_seed_batch_trace_and_the_auto_hole_to_the_evaluation(tmp_pat
     assert capsys.readouterr().out.startswith("expert: 2 episodes, hole fixed, seed 5: full 0% ")
 
 
+def test_cli_defaults_are_the_ones_its_help_states_and_the_librarys(cli_help: dict) -> None:
+    """``pih eval`` without options runs 20 insertions (the paper's), seed 0, lockstep chunks of 10 (results
+    depend on it), the env's 150-step limit, no traces, hole auto, as its help says, and these are
+    EvalSettings' defaults (catches a default changed on one side only, or a help left behind)."""
+    from pih.cli import build_parser
+    from pih.envs import MAX_EPISODE_STEPS
+
+    args = build_parser().parse_args(["eval", "--expert"])
+    lib = EvalSettings()
+    assert (args.episodes, args.seed, args.batch, args.max_steps, args.trace) == \
+        (lib.episodes, lib.seed, lib.batch, lib.max_steps, lib.trace) == (20, 0, 10, None, "off")
+    assert args.hole == "auto" and "auto (default:" in cli_help["eval"]["hole"]
+    assert f"(default {lib.episodes}," in cli_help["eval"]["episodes"]
+    assert f"(default {lib.batch};" in cli_help["eval"]["batch"]
+    assert f"(default: {MAX_EPISODE_STEPS})" in cli_help["eval"]["max_steps"]
+    assert "default off" in cli_help["eval"]["trace"]
+
+
 def _one_line_error(argv: list[str], capsys) -> str:
     assert main(argv) == 2
     err = capsys.readouterr().err

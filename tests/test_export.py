@@ -210,6 +210,21 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
+def test_cli_defaults_are_the_ones_its_help_states(cli_help: dict) -> None:
+    """``pih export`` writes fp32 to policy.onnx by default, and its help's int8 check (N = 100 insertions,
+    at most 3 points lost) is the one :mod:`pih.closed_loop_check` runs (catches a check resized or
+    loosened in the code while the help, and the README, still promise the old one)."""
+    from pih.cli import build_parser
+    from pih.closed_loop_check import EPISODES, MARGIN_POINTS
+
+    args = build_parser().parse_args(["export", "--checkpoint", "run"])
+    assert (args.precision, args.out, args.closed_loop) == ("fp32", Path("policy.onnx"), None)
+    assert "fp32 (default)" in cli_help["export"]["precision"] and "(default policy.onnx)" in cli_help["export"]["out"]
+    assert (EPISODES, MARGIN_POINTS) == (100, 3.0)
+    assert f"(default {EPISODES};" in cli_help["export"]["closed_loop"]
+    assert f"at most {MARGIN_POINTS:g} points" in cli_help["export"]["closed_loop"]
+
+
 def test_export_refuses_a_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     code, err = run_cli(["export", "--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "p.onnx")], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "does not exist" in err

@@ -58,3 +58,41 @@ def test_remove_stale_deletes_only_the_leftovers_of_its_target(tmp_path: Path) -
     assert sorted(p.name for p in tmp_path.iterdir()) == [".tmp-feat.safetensors2.c3", ".tmp-other.safetensors.d4",
                                                           "feat.safetensors"]
     assert remove_stale(tmp_path / "nowhere" / "x.json") == 0
+
+
+def test_a_folder_that_a_file_stands_in_the_way_of_is_named_in_one_line(tmp_path: Path) -> None:
+    """check_folder: a path that is a file, or lies below one, cannot be made a folder, and the error
+    names the file in the way; a new path under folders (however deep) or an existing folder passes."""
+    from pih.io import check_file, check_folder
+
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("keep me")
+    with pytest.raises(PihError, match=f"^--out {blocker} is a file, not a folder$"):
+        check_folder(blocker, "--out")
+    with pytest.raises(PihError, match=f"^--out {blocker}/a/b: {blocker} is a file, not a folder$"):
+        check_folder(blocker / "a" / "b", "--out")
+    check_folder(tmp_path / "new" / "deep", "--out")
+    check_folder(tmp_path, "--out")
+    with pytest.raises(PihError, match=f"^--json {tmp_path} is a folder; give a file name$"):
+        check_file(tmp_path, "--json")
+    with pytest.raises(PihError, match=f"^--json {blocker}/r.json: {blocker} is a file, not a folder$"):
+        check_file(blocker / "r.json", "--json")
+    check_file(tmp_path / "new" / "r.json", "--json")
+    assert blocker.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+@pytest.mark.parametrize("write", [atomic_path, new_file_path])
+def test_a_write_below_a_file_or_onto_a_folder_is_one_line_and_writes_nothing(tmp_path: Path, write) -> None:
+    """Every artefact write (atomic_path, new_file_path) refuses, before it writes, a target below a
+    file (it once raised FileExistsError from mkdir) or a target that is a folder."""
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("keep me")
+    with pytest.raises(PihError, match=f"cannot write {blocker}/out.json: {blocker} is a file, not a folder"):
+        with write(blocker / "out.json") as tmp:
+            tmp.write_text("x")
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(PihError, match="it is a folder" if write is atomic_path else "already exists"):
+        with write(tmp_path / "folder") as tmp:
+            tmp.write_text("x")
+    assert blocker.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["folder", "notes.txt"]
+    assert not any((tmp_path / "folder").iterdir())

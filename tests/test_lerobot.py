@@ -502,6 +502,7 @@ BAD = {
     "no video key": (None, ["--image-key", "observation.images.top"], "no video feature observation.images.top"),
     "old format": (lambda i: i.update(codebase_version="v2.1"), [], "codebase_version 'v2.1'"),
     "other fps": (lambda i: i.update(fps=30), [], "at 30 fps"),
+    "negative split seed": (None, ["--seed", "-1"], "--seed must be >= 0, got -1"),
 }
 
 

@@ -245,6 +245,22 @@ def test_a_condition_that_keeps_the_look_pretrains_on_the_ideal_images(via, fres
     assert [env for _, env in seen] == [EnvConfig()]
 
 
+def test_cli_defaults_are_the_ones_its_help_states(cli_help):
+    """``pih pretrain`` without options pre-trains ``sim`` at seed 0 on the configs' images and epochs, the
+    numbers its help quotes (6000 images; 5 epochs sim, 2 ssl): catches a config default changed without it."""
+    from pih.cli import build_parser
+    from pih.commands.pretrain import config_from_args, objective
+    from pih.policies.pretrain_ssl import SslConfig
+
+    args = build_parser().parse_args(["pretrain"])
+    assert (args.objective, args.seed, args.conditions) == ("sim", 0, None)
+    sim, ssl = (config_from_args(args, objective(name)) for name in ("sim", "ssl"))
+    assert sim == pt.PretrainConfig() and ssl == SslConfig() and sim.images == ssl.images
+    assert f"(default {sim.images})" in cli_help["pretrain"]["images"]
+    assert f"(default {sim.epochs} sim, {ssl.epochs} ssl)" in cli_help["pretrain"]["epochs"]
+    assert "(default sim)" in cli_help["pretrain"]["objective"]
+
+
 def test_config_rejects_impossible_settings():
     with pytest.raises(PihError, match="batch_size"):
         pt.PretrainConfig(images=8, batch_size=16)

@@ -442,6 +442,24 @@ def test_largest_node_cpus_reads_live_nodes_only() -> None:
     assert largest_node_cpus(nodes) == 2 and largest_node_cpus([]) == 0
 
 
+def test_the_help_quotes_the_presets_defaults(cli_help: dict) -> None:
+    """``pih reproduce --help`` gives the presets' seeds, insertions and epochs, and ``--preset``'s defaults
+    (paper; thorough for ``pih sweep``) are the ones named; catches a preset resized without its help."""
+    from pih.cli import build_parser
+    from pih.study.presets import PRESETS
+
+    paper, thorough = PRESETS["paper"], PRESETS["thorough"]
+    assert all(p.seeds == paper.seeds for name, p in PRESETS.items() if name != "thorough")
+    assert f"the preset's; {paper.seeds}, or {thorough.seeds} in thorough)" in cli_help["reproduce"]["seeds"]
+    assert f"the preset's; paper {paper.episodes}, thorough {thorough.episodes})" in cli_help["reproduce"]["episodes"]
+    assert paper.epochs == thorough.epochs
+    assert f"(paper and thorough: {paper.epochs};" in cli_help["reproduce"]["epochs"]
+    parser = build_parser()
+    assert parser.parse_args(["reproduce"]).preset == "paper" and "(default paper)" in cli_help["reproduce"]["preset"]
+    assert parser.parse_args(["sweep", "--conditions", "ideal,noise"]).preset == "thorough"
+    assert "(default thorough)" in cli_help["sweep"]["preset"]
+
+
 # ------------------------------------------------------------------ errors
 def _one_line_error(argv: list[str]) -> str:
     proc = subprocess.run([*PIH, *argv], capture_output=True, text=True, timeout=120)

@@ -353,6 +353,22 @@ def test_cli_help_quotes_the_config_defaults() -> None:
     assert all(fields[k] == v for k, v in DEFAULTS.items())
 
 
+def test_every_default_the_help_quotes_is_the_one_a_run_without_the_flag_gets(tmp_path: Path,
+                                                                              cli_help: dict) -> None:
+    """Each literal ``(default: X)`` in ``pih train --help`` is the TrainConfig value when the flag is left
+    out (catches a default changed in the config but not in a help quoted by hand, as --input-conditioning's)."""
+    import re
+
+    from pih.cli import build_parser
+    from pih.commands.train import config_from_args
+
+    cfg = config_from_args(build_parser().parse_args(["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path)]))
+    quoted = {dest: m.group(1) for dest, text in cli_help["train"].items()
+              if (m := re.search(r"\(default: ([\w.+-]+)[,;)]", text)) and hasattr(cfg, dest)}
+    assert {"controller", "horizon", "input_conditioning", "augment", "chunk_decay"} <= quoted.keys(), quoted
+    assert {dest: str(getattr(cfg, dest)) for dest in quoted} == quoted
+
+
 def test_train_without_options_trains_the_recipe(tmp_path: Path) -> None:
     """``pih train --data F --out D`` alone is the recipe that met the remedies study's goal
     (pih.recipe): resnet+ft-feat, K = 1, 100 epochs, patience 20, the ``sim`` encoder."""
@@ -448,6 +464,19 @@ def test_early_stopping_keeps_the_best_valid_epoch_and_stops_patience_epochs_aft
     saved = _one_step_loss(Policy.load(run), valid)
     assert saved == pytest.approx(min(scores), rel=1e-4) and saved == pytest.approx(summary["valid_loss"], rel=1e-4)
     assert scores[-1] > min(scores) * 1.01, "the last epoch's weights would give another valid loss"
+
+
+def test_a_run_whose_every_valid_loss_is_not_finite_stops_with_one_line(demos: Path, tmp_path: Path) -> None:
+    """A finite learning rate that blows the EEf up (1e30): no epoch has a finite valid loss, so
+    there are no best weights to keep. The run stops with a PihError that says so and names the
+    rate (it once reached load_state_dict({}) and a RuntimeError), and writes no model."""
+    out = tmp_path / "run"
+    with pytest.raises(PihError, match=r"training diverged: no epoch .* had a finite validation loss .*learning "
+                                       r"rate 1e\+30.*lower --lr"):
+        train(_cfg(demos, out, controller="eef", lr=1e30, lr_min_ratio=1.0, epochs=2, patience=5), progress=False)
+    scores = [float(r["valid_loss"]) for r in _metrics(out)]
+    assert len(scores) == 2 and not any(np.isfinite(scores))
+    assert not (out / "model.safetensors").exists() and not (out / "summary.json").exists()
 
 
 def test_a_run_resumed_after_its_best_epoch_keeps_that_epochs_weights(demos: Path, tmp_path: Path,
@@ -586,7 +615,7 @@ def test_the_seed_orders_the_batches_too(demos: Path, tmp_path: Path, monkeypatc
 
 @pytest.mark.parametrize("setting, refused, accepted, message", [
     ("epochs", 0, 1, "epochs must be >= 1"), ("batch_size", 0, 1, "batch size must be >= 1"),
-    ("lr", 0.0, 1e-9, "learning rate must be > 0"), ("lr_min_ratio", 0.0, 1e-9, r"lr_min_ratio must be in \(0, 1\]"),
+    ("lr", 0.0, 1e-9, "learning rate must be a finite number > 0"), ("lr_min_ratio", 0.0, 1e-9, r"lr_min_ratio must be in \(0, 1\]"),
     ("lr_min_ratio", 1.01, 1.0, r"lr_min_ratio must be in \(0, 1\]"),
     ("weight_decay", -1e-9, 0.0, "weight decay must be >= 0"), ("patience", 0, 1, "patience must be >= 1"),
     ("hidden", 0, 1, "hidden width must be >= 1")])

@@ -85,6 +85,7 @@ class DaggerConfig:
                                                                   "beta decay must be in [0, 1]"),
             (self.hole in ("fixed", "random"), "hole must be fixed or random"),
             (self.batch >= 1, "batch must be >= 1"),
+            (int(self.seed) >= 0, f"rollout seed must be >= 0, got {self.seed}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -264,12 +265,14 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
     from tqdm import tqdm
 
     from pih.data.demos import open_demos
+    from pih.io import check_folder
     from pih.train import SUMMARY_FILE, train
 
     train_fn = train_fn or train
     out = cfg.out
     demos_path = Path(cfg.train.data)
     open_demos(demos_path).close()  # a bad file fails here, before anything is written
+    check_folder(out, "--out")
     out.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"format": "pih-dagger", "format_version": 1, "settings": cfg.to_dict(),
                               "demos": str(demos_path), "rounds": []}

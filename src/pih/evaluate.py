@@ -92,6 +92,8 @@ class EvalSettings:
             raise PihError(f"invalid eval setting: trace {self.trace!r}; use one of {', '.join(TRACE_MODES)}")
         if self.episodes < 1:
             raise PihError(f"invalid eval setting: episodes must be >= 1, got {self.episodes}")
+        if int(self.seed) < 0:
+            raise PihError(f"invalid eval setting: seed must be >= 0, got {self.seed}")
         if self.batch < 1:
             raise PihError(f"invalid eval setting: batch must be >= 1, got {self.batch}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -278,6 +280,8 @@ def read_checkpoint_config(run_dir: Path) -> dict:
     from pih.io import read_json
 
     run_dir = Path(run_dir)
+    if run_dir.is_file():
+        raise PihError(f"checkpoint {run_dir} is a file; pass a run folder written by `pih train`")
     if not run_dir.is_dir():
         raise PihError(f"checkpoint {run_dir} does not exist; pass a run folder written by `pih train`")
     if not (run_dir / "config.json").is_file():

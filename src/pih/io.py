@@ -43,10 +43,46 @@ def new_file_path(target: str | Path) -> Iterator[Path]:
         yield tmp
 
 
+def file_in_the_way(path: str | Path) -> Path | None:
+    """The first existing path of ``path`` and the folders above it, when it is not a folder (it
+    stops ``path`` from being made a folder); None when ``path`` can be one."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
+
+
+def check_folder(path: str | Path, what: str) -> None:
+    """A one-line :class:`PihError` naming ``what`` (``--out``) when ``path`` cannot be a folder:
+    it is a file, or a folder above it is one."""
+    blocker = file_in_the_way(path)
+    if blocker is not None:
+        raise PihError(f"{what} {path} is a file, not a folder" if blocker == Path(path)
+                       else f"{what} {path}: {blocker} is a file, not a folder")
+
+
+def check_file(path: str | Path, what: str) -> None:
+    """A one-line :class:`PihError` naming ``what`` (``--json``) when ``path`` cannot be written as
+    a file: it is a folder, or a folder above it is a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise PihError(f"{what} {path} is a folder; give a file name")
+    blocker = file_in_the_way(path.parent)
+    if blocker is not None:
+        raise PihError(f"{what} {path}: {blocker} is a file, not a folder")
+
+
 @contextlib.contextmanager
 def _written_beside(target: Path, publish: Callable[[Path, Path], None]) -> Iterator[Path]:
     """A temporary file beside ``target`` to write; once written and synced, ``publish(tmp,
-    target)`` puts it in place; the temporary file is removed either way."""
+    target)`` puts it in place; the temporary file is removed either way. A target that is a
+    folder, or whose parent cannot be one, is a one-line :class:`PihError` before anything is written."""
+    if target.is_dir():
+        raise PihError(f"cannot write {target}: it is a folder")
+    blocker = file_in_the_way(target.parent)
+    if blocker is not None:
+        raise PihError(f"cannot write {target}: {blocker} is a file, not a folder")
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
     os.close(fd)

@@ -152,7 +152,8 @@ class TrainConfig:
                 object.__setattr__(self, name, Path(getattr(self, name)))
         checks = [
             (self.horizon >= 1, "horizon must be >= 1"), (self.epochs >= 1, "epochs must be >= 1"),
-            (self.batch_size >= 1, "batch size must be >= 1"), (self.lr > 0, "learning rate must be > 0"),
+            (self.batch_size >= 1, "batch size must be >= 1"),
+            (math.isfinite(self.lr) and self.lr > 0, "learning rate must be a finite number > 0"),
             (0 < self.lr_min_ratio <= 1, "lr_min_ratio must be in (0, 1]"),
             (self.weight_decay >= 0, "weight decay must be >= 0"), (self.patience >= 1, "patience must be >= 1"),
             (self.hidden >= 1, "hidden width must be >= 1"),
@@ -162,6 +163,8 @@ class TrainConfig:
             (self.augment in AUGMENTATIONS, f"augment must be one of {', '.join(AUGMENTATIONS)}, not {self.augment!r}"),
             (self.augment_copies >= 1, f"augment copies must be >= 1, not {self.augment_copies}"),
             (0 <= self.augment_pad <= MAX_PAD, f"augment pad must be 0 to {MAX_PAD} pixels, not {self.augment_pad}"),
+            (self.augment != "none" or (self.augment_copies, self.augment_pad) == (DEFAULT_COPIES, DEFAULT_PAD),
+             "augment copies and augment pad need augment shift (without it nothing is shifted)"),
             *self._chunk_checks(),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]
@@ -415,9 +418,12 @@ def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split:
 
 # --------------------------------------------------------------------------- run folder
 def _prepare_out_dir(cfg: TrainConfig) -> None:
+    from pih.io import check_folder
+
     out = cfg.out
-    if out.exists() and not out.is_dir():
-        raise PihError(f"--out {out} is a file, not a folder")
+    check_folder(out, "--out")
+    if cfg.encoder_store is not None:
+        check_folder(cfg.encoder_store, "--encoder-store")
     if out.is_dir():  # a kill during a write leaves only temporary files: they hold nothing
         for stale in out.glob(".tmp-*"):
             stale.unlink(missing_ok=True)
@@ -869,5 +875,10 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
         loop, best = _load_state(cfg.out, run.model, run.optimizer, run.generator)
     normalise_once(run)  # with the buffers the run trains under (a resumed state's)
     best = _run_epochs(run, loop, best, progress)
+    if not best:
+        last = loop.history[-1] if loop.history else {}
+        raise PihError(f"training diverged: no epoch of {cfg.out} had a finite validation loss (last valid loss "
+                       f"{last.get('valid_loss', float('nan')):.3g} mm^2 at learning rate {cfg.lr:g}); "
+                       "rerun with a lower --lr and --force")
     _finish(run, loop, best, encoder, fingerprint)
     return cfg.out

@@ -70,6 +70,8 @@ def _source(args: argparse.Namespace):
         from pih.errors import PihError
         from pih.export import OnnxSource
 
+        if args.onnx.is_dir():
+            raise PihError(f"--onnx {args.onnx} is a folder; pass the .onnx file written by `pih export`")
         if not args.onnx.is_file():
             raise PihError(f"--onnx {args.onnx} does not exist; pass a file written by `pih export`")
         return OnnxSource(args.onnx)
@@ -80,10 +82,16 @@ def _source(args: argparse.Namespace):
 def _check_args(args: argparse.Namespace) -> None:
     from pih.errors import PihError
 
+    from pih.io import check_file, check_folder
+
     if args.workers is not None and args.workers < 1:
         raise PihError(f"--workers must be >= 1, got {args.workers}")
-    if args.json is not None and args.json.exists() and not args.force:
-        raise PihError(f"{args.json} already exists; use --force to overwrite it")
+    if args.json is not None:
+        check_file(args.json, "--json")
+        if args.json.exists() and not args.force:
+            raise PihError(f"{args.json} already exists; use --force to overwrite it")
+    if args.video is not None:
+        check_folder(args.video, "--video")
     if args.hole not in ("auto", "fixed", "random"):
         raise PihError(f"unknown --hole {args.hole!r}; use fixed, random or auto")
     if args.conditions is not None:

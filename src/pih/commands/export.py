@@ -62,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
     if args.precision == "fp32":
         if args.closed_loop is not None:
             raise PihError("--closed-loop checks an int8 file against fp32; the fp32 file equals PyTorch to 1e-5 m")
+        if args.calibration_data is not None:
+            raise PihError("--calibration-data calibrates an int8 export; an fp32 one needs no data "
+                           "(add --precision int8)")
         print(export(args.checkpoint, args.out, force=args.force).line())
         return 0
     from pih.quantize import quantize_policy

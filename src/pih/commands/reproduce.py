@@ -35,7 +35,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="torchvision's ImageNet ResNet18 weights (resnet18-f37072fd.pth): adds ImageNet-encoder "
                         "confounder rows to a preset that has confounder rows (thorough)")
     p.add_argument("--remedies", default=None, metavar="LIST",
-                   help="remedy rows beyond the paper for the goal-independent controllers (x.1, x.4, x.7) at K = 1: "
+                   help="remedy rows beyond the paper for the goal-independent controllers (x.1, x.4, x.7), at K = 1 "
+                        "(dart also at K = 2 and 3): "
                         "comma-separated names from dagger, dart, clip, shift, chunk, force-dart, dagger+dart, or all "
                         "(pih.study.remedies); each is paired with the study's own network on the same starts")
     p.add_argument("--conditions", default="ideal", metavar="NAME",

@@ -80,9 +80,10 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                         f"trained policy see clean images (default: {DEFAULTS['augment']}, the paper's recipe)")
     p.add_argument("--augment-copies", type=int, metavar="C",
                    help="shifted copies of the training split whose features are cached, frozen encoder only; each "
-                        f"costs one feature pass over the training images (default: {DEFAULTS['augment_copies']})")
+                        f"costs one feature pass over the training images; needs --augment shift "
+                        f"(default: {DEFAULTS['augment_copies']})")
     p.add_argument("--augment-pad", type=int, metavar="P",
-                   help=f"largest shift in pixels, 0 to 30 (default: {DEFAULTS['augment_pad']})")
+                   help=f"largest shift in pixels, 0 to 30; needs --augment shift (default: {DEFAULTS['augment_pad']})")
     p.add_argument("--chunk", type=int, metavar="H",
                    help="action chunking (ACT-style): the head predicts the next H actions from one observation, "
                         "trained on the demonstration's next H labels (masked past its end); refused with "

@@ -133,8 +133,10 @@ def run_sweep(preset: str, conditions: Sequence[str], root: Path, seeds: int | N
     """Run (or resume) each condition's study in ``root/<condition>`` and write the sweep's files.
     ``options(folder)``: the :class:`pih.study.pipeline.Options` of one condition's study (executor,
     workers, progress; the selection is the sweep's)."""
+    from pih.io import check_folder
     from pih.study.pipeline import Options, reproduce
 
+    check_folder(root, "--out")  # before the first condition's study starts
     start = time.perf_counter()
     root = Path(root).resolve()
     results = []

@@ -362,6 +362,8 @@ def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, 
     out = Path(out)
     if out.exists():
         raise PihError(f"{out} already exists; choose a new --out (it is never overwritten)")
+    if int(seed) < 0:
+        raise PihError(f"--seed must be >= 0, got {seed}")
     source = open_lerobot(data, image_key)
     attrs = _root_attrs(source, seed)
     use_splits = L.SPLIT_COLUMN in source.columns
