@@ -276,6 +276,27 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(case: str, demos: Path
     assert snapshot(tmp_path, demos.parent, checkpoint) == before, "something was written or changed"
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["dagger", "--data", "d.hdf5", "--out", "dag", "--hole", "bad"], "argument --hole: invalid choice: 'bad'"),
+    (["train", "--data", "d.hdf5", "--out", "run", "--epochs", "two"], "argument --epochs: invalid int value: 'two'"),
+    (["eval", "--episodes", "2"], "one of the arguments --checkpoint --onnx --expert is required"),
+    (["collect", "--episdoes", "2"], "unrecognized arguments: --episdoes 2"),
+    (["colect"], "argument COMMAND: invalid choice: 'colect'"),
+], ids=["choice", "not-an-int", "missing-required", "unknown-flag", "unknown-command"])
+def test_a_flag_argparse_refuses_is_one_line_and_exit_2(argv: list[str], message: str, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    """What argparse itself refuses has the shape of every other bad input: one line naming the flag
+    and pointing to --help, exit status 2, nothing written (not argparse's usage block first)."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2
+    assert err.count("\n") == 1 and message in err and err.rstrip().endswith("--help)"), err
+    assert not any(tmp_path.iterdir())
+
+
 def test_debug_shows_the_traceback(demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     inputs = Inputs(tmp_path, demos, Path("unused"))
     argv = CASES["dataset-not-hdf5"][0](inputs)

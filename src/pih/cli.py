@@ -12,6 +12,7 @@ import argparse
 import importlib
 import sys
 import traceback
+from typing import NoReturn
 
 COMMANDS = ("collect", "train", "dagger", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
             "pretrain", "sweep", "compare")
@@ -22,8 +23,17 @@ RESUMABLE = ("collect", "train")
 """Commands that continue an interrupted run with ``--resume`` (``reproduce`` resumes by rerunning)."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error shape: a flag argparse itself refuses (an unknown choice,
+    a value that is not a number, a missing required flag) is one line and exit status 2, as a
+    :class:`pih.errors.PihError` is, instead of the usage block and then the error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pih", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="pih", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
