@@ -164,6 +164,8 @@ def test_missing_networks_drop_out_of_a_pooled_question() -> None:
     a = answer(q, _table({"2.1/random": 0.2, "1.1/random": 0.8}), resamples=500)
     assert a is not None and a.used_pairs == (("2.1", "1.1"),) and a.verdict == "contradicted"
     assert answer(q, _table({}), resamples=10) is None
+    record = a.to_dict()  # results.json's answer: which pairs were pooled, and how many
+    assert record["network_pairs"] == [["2.1", "1.1"]] and record["pairs"] == a.effect.pairs == 1
 
 
 def test_a_pooled_question_needs_the_same_training_seeds_in_every_pair() -> None:

@@ -80,7 +80,7 @@ class Answer:
     def to_dict(self) -> dict:
         q = self.question
         return {"question": q.question, "label": q.label, "claim": q.claim, "scope": q.scope, "sign": q.sign,
-                "pairs": [list(p) for p in self.used_pairs], "verdict": self.verdict, **self.effect.to_dict()}
+                "network_pairs": [list(p) for p in self.used_pairs], "verdict": self.verdict, **self.effect.to_dict()}
 
 
 def _nid(controller: str, k: int) -> str:
