@@ -33,6 +33,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``pih`` argument parser with one subcommand per :mod:`pih.commands` module that exists."""
     parser = _Parser(prog="pih", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``pih`` on ``argv`` (default ``sys.argv[1:]``); returns the exit status (a :class:`PihError`: its
+    ``exit_code``, one line on stderr; Ctrl-C: 130)."""
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     args = parser.parse_args(argv)

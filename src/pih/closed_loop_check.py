@@ -44,9 +44,12 @@ class ClosedLoopCheck:
 
     @property
     def passed(self) -> bool:
+        """Whether the candidate lost at most :data:`MARGIN_POINTS` points of full insertion (paired estimate)."""
         return self.effect.effect >= -MARGIN_POINTS
 
     def line(self) -> str:
+        """One line: paired insertions, both full-insertion rates (%), the difference (points) with its
+        interval, McNemar's p, the force-abort rates and the verdict."""
         e, (fa_ref, fa_new) = self.effect, self.force_aborts
         verdict = "kept" if self.passed else f"more than {MARGIN_POINTS:g} points lost"
         return (f"closed loop, {e.n} paired insertions (hole {self.hole}, seed {EVAL_SEED}): fp32 {e.b_full:.1f} %, "

@@ -96,6 +96,8 @@ class DaggerConfig:
         return self.beta * self.beta_decay ** (round_ - 1)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings (``dagger.json``'s ``settings``, the aggregate's ``dagger`` attribute);
+        ``train`` and ``out`` left out, ``expert`` as a dict."""
         return {"rounds": self.rounds, "episodes": self.episodes, "beta": self.beta, "beta_decay": self.beta_decay,
                 "hole": self.hole, "seed": self.seed, "batch": self.batch, "max_steps": self.max_steps, "expert": dataclasses.asdict(self.expert)}
 

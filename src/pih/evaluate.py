@@ -102,6 +102,7 @@ class EvalSettings:
             raise PihError(f"invalid eval setting: hole {self.hole!r}; use fixed, random or an (x, y) position")
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (the record's ``settings``): ``hole`` and ``peg_offset`` as lists of metres."""
         d = dataclasses.asdict(self)
         d["hole"] = self.hole if isinstance(self.hole, str) else [float(v) for v in self.hole]
         d["peg_offset"] = None if self.peg_offset is None else [float(v) for v in self.peg_offset]
@@ -142,9 +143,11 @@ class StatelessPolicy:
     keys: tuple[str, ...] = OBS_KEYS
 
     def reset(self, episode: int, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        """Nothing: the policy keeps no state between steps."""
         pass
 
     def act(self, obs: Mapping[str, np.ndarray], episodes: Sequence[int]) -> np.ndarray:
+        """``fn(obs)``: actions (B, 3) m, base frame, for the stacked observations."""
         return np.asarray(self.fn(obs))
 
 
@@ -201,23 +204,29 @@ class ExpertSource:
     """The :class:`EnvConfig` to evaluate in; None for the default."""
 
     def describe(self) -> str:
+        """``expert`` (the record's ``checkpoint``)."""
         return "expert"
 
     def name(self) -> str:
+        """``expert``."""
         return "expert"
 
     def env_config(self) -> EnvConfig:
+        """``env``, or the default :class:`EnvConfig`."""
         from pih.envs.peg_in_hole import EnvConfig
 
         return self.env or EnvConfig()
 
     def goal_independent(self) -> bool:
+        """False: the expert is told the hole position."""
         return False
 
     def keys(self) -> tuple[str, ...]:
+        """The observation keys the expert reads (``ft``, ``ee``)."""
         return _ExpertPolicy.keys
 
     def load(self) -> BatchPolicy:
+        """The scripted expert of ``config`` as a :class:`BatchPolicy`, one expert per episode."""
         from pih.expert import ExpertConfig
 
         return _ExpertPolicy(self.config or ExpertConfig())
@@ -244,21 +253,26 @@ class CheckpointSource:
     run_dir: Path
 
     def describe(self) -> str:
+        """The run folder's path (the record's ``checkpoint``)."""
         return str(self.run_dir)
 
     def _config(self) -> dict:
         return read_checkpoint_config(self.run_dir)
 
     def name(self) -> str:
+        """The controller's name in the run's config.json."""
         return str(_spec(self._config()).get("name", "unknown"))
 
     def keys(self) -> tuple[str, ...]:
+        """The observation keys the checkpoint's controller reads."""
         return _spec_keys(_spec(self._config()))
 
     def env_config(self) -> EnvConfig:
+        """The env config the checkpoint was trained in (config.json ``env_config``)."""
         return checkpoint_env_config(self.run_dir, self._config())
 
     def goal_independent(self) -> bool:
+        """Whether the controller reads no ``ee`` (config.json's spec says; older configs: its keys)."""
         spec = _spec(self._config())
         if "goal_independent" in spec:
             return bool(spec["goal_independent"])
@@ -368,7 +382,7 @@ class EpisodeRecord:
     (``paper_outcome``, one of :data:`pih.envs.outcomes.PAPER_GRADES`) and whether the protective
     stop tripped, steps taken, final tip depth below the rim (m), peak contact force (N), hole
     position (3,) m, the measured tip trajectory ``ee`` (steps + 1, 3), m, base frame (initial
-    observation first), and the per-step ``trace`` when one was kept (:func:`trace_columns`)."""
+    observation first), and the per-step ``trace`` when one was kept (:data:`TRACE_COLUMNS`)."""
 
     episode: int
     seed: int
@@ -383,6 +397,7 @@ class EpisodeRecord:
     trace: dict | None = None
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (one entry of the record's ``episodes``); ``trace`` only when one was kept."""
         d = dataclasses.asdict(self)
         if d["trace"] is None:
             del d["trace"]

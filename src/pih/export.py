@@ -44,9 +44,11 @@ from pih.policies.chunking import ChunkSpec
 from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec
 
 if TYPE_CHECKING:
+    import onnxruntime as ort
     import torch
 
     from pih.envs.peg_in_hole import EnvConfig
+    from pih.evaluate import BatchPolicy
     from pih.policies.policy import Policy
 
 EXPORT_FORMAT = "pih-onnx-policy"
@@ -81,6 +83,7 @@ class ExportSummary:
     seconds: float
 
     def line(self) -> str:
+        """One line: the file written, its size, the controller and the ONNX/PyTorch parity (m)."""
         size = f"{self.file_bytes / 1e6:.1f} MB" if self.file_bytes >= 1e6 else f"{self.file_bytes / 1e3:.0f} kB"
         return (f"exported {self.controller} (inputs {', '.join(self.inputs)}) -> {self.out} {size}; "
                 f"ONNX Runtime vs PyTorch max |diff| {self.max_abs_diff:.2g} m in {self.seconds:.1f} s")
@@ -246,7 +249,7 @@ def deployment_threads() -> int:
     return policy()
 
 
-def session_options(threads: int | None = None, optimization: str = "all"):
+def session_options(threads: int | None = None, optimization: str = "all") -> "ort.SessionOptions":
     """ONNX Runtime options for a control loop: ``threads`` intra-op threads (None: every core,
     :func:`deployment_threads`), sequential execution, graph optimisation ``all`` / ``extended``
     / ``basic`` / ``none``."""
@@ -309,6 +312,7 @@ class OnnxPolicy:
 
     @property
     def goal_independent(self) -> bool:
+        """Whether the controller reads no ``ee`` (so it can follow a moved hole)."""
         return self.spec.goal_independent
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -428,15 +432,20 @@ class OnnxSource:
         return _cached_metadata(str(path.resolve()), stat and (stat.st_mtime_ns, stat.st_size))
 
     def describe(self) -> str:
+        """The file's path (the record's ``checkpoint``)."""
         return str(self.path)
 
     def name(self) -> str:
+        """The controller's name in the file's metadata."""
         return str(self._metadata()["controller_name"])
 
     def keys(self) -> tuple[str, ...]:
+        """The observation keys the exported controller reads."""
         return ControllerSpec.from_dict(self._metadata()["controller"]).keys
 
     def env_config(self) -> "EnvConfig":
+        """The env config the exported controller was trained in (its metadata's); :class:`PihError`
+        when this version does not know it."""
         from pih.envs.peg_in_hole import EnvConfig
 
         try:
@@ -445,9 +454,12 @@ class OnnxSource:
             raise PihError(f"{self.path} has an env config this version does not know ({exc}); export it again") from exc
 
     def goal_independent(self) -> bool:
+        """Whether the exported controller reads no ``ee`` (its metadata says)."""
         return bool(self._metadata()["goal_independent"])
 
-    def load(self):
+    def load(self) -> "BatchPolicy":
+        """The file under ONNX Runtime (``threads`` intra-op threads) as a :class:`pih.evaluate.BatchPolicy`:
+        actions (B, 3) m, base frame; a chunked head through :class:`~pih.policies.chunking.ChunkedPolicy`."""
         from pih.evaluate import StatelessPolicy
         from pih.policies.chunking import ChunkedPolicy
 

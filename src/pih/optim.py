@@ -72,7 +72,7 @@ class LeanAdam(torch.optim.Adam):
             work.append((group, params, states))
         return work
 
-    def step(self, closure=None):  # type: ignore[override]
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
         """One Adam step; returns the closure's loss when one is given (that call is Adam's own)."""
         work = None if closure is not None else self._lean_groups()
         if work is None:

@@ -94,6 +94,7 @@ class ActionError:
     samples: int
 
     def to_dict(self) -> dict:
+        """JSON-ready dict: ``max_mm``, ``p99_mm``, ``mean_mm`` (mm) and ``samples``."""
         return {"max_mm": self.max_mm, "p99_mm": self.p99_mm, "mean_mm": self.mean_mm, "samples": self.samples}
 
 
@@ -216,6 +217,7 @@ class QuantSummary:
     """(plan, p99 action error in mm) of each plan tried before the kept one."""
 
     def line(self) -> str:
+        """One line: the file written, its size, weights and plan, the action error against fp32 (mm), seconds."""
         e = self.error
         what = "image trunk" if self.plan == "trunk" else "image trunk but its first convolution"
         tried = "".join(f"; plan '{plan}' had p99 {p99:.3f} mm" for plan, p99 in self.rejected)

@@ -197,6 +197,8 @@ class TrainConfig:
         return ChunkSpec(self.chunk, self.chunk_exec, self.chunk_decay)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of every field, paths as strings (config.json's ``train_config`` is this,
+        less the options the run does not use)."""
         d = dataclasses.asdict(self)
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
 
@@ -230,6 +232,7 @@ class SplitTensors:
         return len(self.actions)
 
     def to(self, device: torch.device) -> "SplitTensors":
+        """The split with every tensor on ``device``."""
         move = lambda t: None if t is None else t.to(device)  # noqa: E731
         net_inputs = None if self.net_inputs is None else tuple(move(t) for t in self.net_inputs)
         return dataclasses.replace(self, **{f.name: move(getattr(self, f.name)) for f in dataclasses.fields(self)
@@ -568,6 +571,7 @@ class LoopState:
     history: list[dict] = field(default_factory=list)
 
     def done(self, cfg: TrainConfig) -> bool:
+        """Whether training is over: ``cfg.epochs`` epochs run, or ``cfg.patience`` epochs since the best one."""
         return self.epoch >= cfg.epochs or self.epoch - self.best_epoch >= cfg.patience
 
 

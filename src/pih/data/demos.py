@@ -76,6 +76,7 @@ class CollectSummary:
 
     @property
     def bytes_per_demo(self) -> float:
+        """File size per episode of the file, bytes."""
         return self.file_bytes / max(1, self.episodes)
 
     def line(self) -> str:

@@ -152,6 +152,7 @@ class SplitArrays:
 
     @property
     def num_episodes(self) -> int:
+        """Number of demos E in the split."""
         return len(self.demos)
 
 
@@ -174,6 +175,7 @@ class DemoFile:
 
     @property
     def phase_names(self) -> list[str]:
+        """The phase labels the ``phase`` arrays index (root attribute ``phase_names``)."""
         return list(self._attrs["phase_names"])
 
     def split(self, name: str) -> list[str]:
@@ -194,6 +196,7 @@ class DemoFile:
         return counts
 
     def num_samples(self, name: str) -> int:
+        """Recorded steps T of demo ``name``."""
         return int(self._group(name).attrs["num_samples"])
 
     def array(self, name: str, key: str) -> np.ndarray:
@@ -213,6 +216,7 @@ class DemoFile:
         )
 
     def close(self) -> None:
+        """Close the HDF5 file."""
         self._f.close()
 
     def __enter__(self) -> "DemoFile":
@@ -270,7 +274,11 @@ def file_identity(path: Path) -> tuple | None:
 
 
 def load_split(path: str | Path, split: str, keys: Sequence[str] = ("ee", "ft", "actions")) -> SplitArrays:
-    """Concatenate arrays ``keys`` over the demos of mask ``split``; images only if ``"image"`` is asked."""
+    """Concatenate arrays ``keys`` over the demos of mask ``split``; images only if ``"image"`` is asked.
+
+    Returns :class:`SplitArrays`: per key an (N, ...) array, N the split's samples (``image``
+    (N, S, S, 3) uint8; ``ft`` (N, 6) float32 N, N*m; ``ee`` and ``actions`` (N, 3) float32 m, base
+    frame), plus each sample's ``episode`` and ``step`` (N,) and the demos' ``starts`` (E+1,)."""
     unknown = [k for k in keys if k not in ARRAY_KEYS]
     if unknown:
         raise PihError(f"unknown key(s) {', '.join(map(repr, unknown))}; use some of {', '.join(ARRAY_KEYS)}")

@@ -59,10 +59,12 @@ class NoiseInjection:
         return any(s > 0 for s in self.sigma) and self.episodes > 0 and self.steps > 0
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (the file's ``noise`` attribute): sigma (3,) m and the two fractions."""
         return {"sigma": list(self.sigma), "episodes": self.episodes, "steps": self.steps}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "NoiseInjection":
+        """Inverse of :meth:`to_dict`; None (a clean collection) gives no noise."""
         d = d or {}
         return cls(tuple(d.get("sigma", (0.0, 0.0, 0.0))), float(d.get("episodes", 1.0)), float(d.get("steps", 1.0)))
 

@@ -53,6 +53,8 @@ class EpisodeRunner:
         self.expert = make_expert(self.env, job.expert_config)
 
     def __call__(self, index: int) -> ShardInfo:
+        """Run episode ``index`` (its env seed from :func:`episode_seed`) and write its shard; the
+        shard's summary. ``RuntimeError`` when the simulation became unstable."""
         seed = episode_seed(self.job.seed, index)
         try:
             noise = EpisodeNoise(self.job.noise, self.job.seed, index) if self.job.noise is not None else None
@@ -63,6 +65,7 @@ class EpisodeRunner:
         return ShardInfo(index, episode.outcome, episode.num_samples)
 
     def close(self) -> None:
+        """Close the env."""
         self.env.close()
 
 

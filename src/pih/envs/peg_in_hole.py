@@ -485,6 +485,7 @@ class PegInHoleEnv(gym.Env):
 
     @property
     def progress(self) -> EpisodeProgress:
+        """The episode's progress so far (max depth, peak force, contact, stop), what the outcome is decided from."""
         return self._progress
 
     def _phase(self) -> str:
@@ -532,6 +533,7 @@ class PegInHoleEnv(gym.Env):
         return self._outside.render(self.data)
 
     def close(self) -> None:
+        """Release the renderers and close the env."""
         for cam in (self._wrist, self._outside):
             if cam is not None:
                 cam.close()

@@ -183,6 +183,7 @@ class ChunkedPolicy:
         self._executor = make_executor(spec)
 
     def reset(self, episode: int, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        """Episode ``episode`` starts: its executor forgets the chunks of the episode before."""
         self._executor.reset(episode)
 
     def act(self, obs: Mapping[str, np.ndarray], episodes: Sequence[int]) -> np.ndarray:

@@ -40,6 +40,7 @@ class RangeClip(nn.Module):
         self.hi.copy_(z.max(0).values)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """``z`` (B, dim) normalised, clamped per dimension to ``[lo, hi]``."""
         return torch.minimum(torch.maximum(z, self.lo), self.hi)  # ONNX: Max, Min (per-dimension bounds)
 
 

@@ -61,9 +61,11 @@ class Normalizer(nn.Module):
         self.std.copy_(x.std(0, unbiased=False).clamp_min(floor).float())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / std`` of ``x`` (B, dim), in ``x``'s units before, unitless after."""
         return (x - self.mean) / self.std
 
     def inverse(self, y: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`forward`: ``y * std + mean`` (B, dim), back in the original units."""
         return y * self.std + self.mean
 
 
@@ -120,6 +122,8 @@ class ControllerNet(nn.Module):
                 clip.fit(self.norms[key](data[key].float()))
 
     def forward(self, feat: torch.Tensor | None, ft: torch.Tensor | None, ee: torch.Tensor | None) -> torch.Tensor:
+        """Action (B, 3) m, base frame (a chunked head: (B, H, 3)) from raw inputs: image features
+        ``feat`` (B, 512), ``ft`` (B, 6) N, N*m, ``ee`` (B, 3) m; None for an input the controller does not read."""
         return self.forward_normalized(self.normalize_inputs({"image": feat, "ft": ft, "ee": ee}))
 
     def forward_normalized(self, inputs: dict[str, torch.Tensor | None]) -> torch.Tensor:
@@ -164,6 +168,8 @@ class PolicyModule(nn.Module):
         self.net = net
 
     def forward(self, image: torch.Tensor, ft: torch.Tensor, ee: torch.Tensor) -> torch.Tensor:
+        """Action (B, 3) m, base frame (a chunked head: (B, H, 3)) from raw observations: ``image``
+        (B, 60, 60, 3) uint8, ``ft`` (B, 6) float32 N, N*m, ``ee`` (B, 3) float32 m; unused inputs ignored."""
         feat = self.encoder(image) if self.encoder is not None else None
         return self.net(feat, ft, ee)
 

@@ -45,9 +45,11 @@ class EncoderRef:
 
     @property
     def file(self) -> str:
+        """The encoder's file name in a store: ``<sha256>.safetensors``."""
         return f"{self.sha256}{SUFFIX}"
 
     def to_dict(self) -> dict[str, str]:
+        """The keys config.json's ``encoder`` block gains: ``file``, ``sha256``, ``store``."""
         return {"file": self.file, "sha256": self.sha256, "store": self.store}
 
     @classmethod

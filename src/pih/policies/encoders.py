@@ -77,6 +77,7 @@ class ImageEncoder(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """Features (B, 512) float32 of uint8 RGB images ``image`` (B, H, W, 3), ImageNet-normalised inside."""
         x = image.permute(0, 3, 1, 2).float().div(255.0)
         return self.trunk((x - self.mean) / self.std)
 

@@ -72,6 +72,7 @@ from pih.errors import PihError
 
 if TYPE_CHECKING:
     import torch
+    from tqdm import tqdm
 
     from pih.envs.peg_in_hole import EnvConfig
 
@@ -145,6 +146,7 @@ class PretrainConfig:
                 raise PihError(f"invalid pretrain setting: {message}")
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of every field (part of the cache key and the sidecar)."""
         return dataclasses.asdict(self)
 
 
@@ -462,8 +464,12 @@ def _autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
-def train_epoch(model, optimizer, scheduler, images, targets, config: PretrainConfig, generator, bar) -> float:
-    """One pass in shuffled batches; returns the mean training loss (standardised MSE)."""
+def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+                images: torch.Tensor, targets: torch.Tensor, config: PretrainConfig, generator: torch.Generator,
+                bar: tqdm) -> float:
+    """One pass in shuffled batches of ``images`` (N, H, W, 3) uint8 against ``targets`` (N, 3)
+    (``hole_position - ee``, standardised per axis), the order drawn from ``generator``; one
+    ``scheduler`` step and one ``bar`` tick per batch. Returns the mean training loss (standardised MSE)."""
     import torch
 
     model.train()
@@ -485,8 +491,9 @@ def train_epoch(model, optimizer, scheduler, images, targets, config: PretrainCo
     return total / steps
 
 
-def predict(model, images, batch_size: int = 128):
-    """Model outputs (N, 3) in eval mode, fp32 (as a frozen encoder with its head would run)."""
+def predict(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 128) -> torch.Tensor:
+    """Model outputs (N, 3) in eval mode, fp32 (as a frozen encoder with its head would run), for
+    ``images`` (N, H, W, 3) uint8; standardised targets (multiply by the std, add the mean: m)."""
     import torch
 
     model.eval()

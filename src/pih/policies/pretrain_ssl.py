@@ -106,6 +106,8 @@ from pih.policies.pretrain import (
 if TYPE_CHECKING:
     import torch
 
+    from pih.policies.encoders import ImageEncoder
+
 FORMAT_VERSION = 1
 """Version of the objective, the augmentations and the file layout; part of the cache key."""
 
@@ -302,7 +304,8 @@ def make_model(config: SslConfig) -> torch.nn.Module:
     return model
 
 
-def train_step(model, optimizer, scheduler, batch: torch.Tensor, config: SslConfig, generator) -> float:
+def train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+               batch: torch.Tensor, config: SslConfig, generator: torch.Generator) -> float:
     """One SimCLR step on uint8 images ``(B, H, W, 3)``: two views each, NT-Xent, AdamW; returns the loss."""
     import torch
 
@@ -354,7 +357,7 @@ def fit(seed: int, config: SslConfig, images: np.ndarray, progress: bool) -> tup
 
 
 # --------------------------------------------------------------------------- probe
-def features(encoder, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+def features(encoder: ImageEncoder, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
     """Frozen 512-d features ``(N, 512)`` float64 of uint8 images ``(N, H, W, 3)``, as the feature
     cache computes them (:func:`pih.policies.encoders.inference_encoder`)."""
     import torch

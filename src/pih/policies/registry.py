@@ -65,12 +65,15 @@ class ControllerSpec:
         return width + (FEATURE_WIDTH if self.features else 0)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (config.json ``controller``): the fields plus ``keys``, ``goal_independent``
+        and ``head_input_width``."""
         return {"name": self.name, "image": self.image, "raw": list(self.raw), "features": list(self.features),
                 "keys": list(self.keys), "goal_independent": self.goal_independent,
                 "head_input_width": self.head_input_width, "description": self.description}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerSpec":
+        """Inverse of :meth:`to_dict` (the derived keys are ignored)."""
         return cls(name=str(d["name"]), image=bool(d["image"]), raw=tuple(d.get("raw", ())),
                    features=tuple(d.get("features", ())), description=str(d.get("description", "")))
 

@@ -49,6 +49,7 @@ class BasicBlock(nn.Module):
         self.downsample = downsample
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The block's output (B, C_out, H', W') for ``x`` (B, C_in, H, W): two 3x3 convolutions plus the shortcut."""
         out = self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x)))))
         identity = x if self.downsample is None else self.downsample(x)
         out += identity
@@ -94,6 +95,7 @@ class ResNet18(nn.Module):
                 nn.init.zeros_(module.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``fc`` of the average-pooled trunk: ``x`` (B, 3, H, W) float -> (B, num_classes)."""
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
         return self.fc(torch.flatten(self.avgpool(x), 1))

@@ -73,6 +73,7 @@ class Camera:
         return self._out.copy()
 
     def close(self) -> None:
+        """Release the renderer."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -238,6 +238,7 @@ class SceneConfig:
 
     @property
     def peg_radius(self) -> float:
+        """Peg radius, m."""
         return self.peg_diameter / 2
 
     @property
@@ -247,10 +248,12 @@ class SceneConfig:
 
     @property
     def ring_thickness(self) -> float:
+        """Radial thickness of the hole's ring, m."""
         return 0.008
 
     @property
     def ring_outer_radius(self) -> float:
+        """Outer radius of the hole's ring, m."""
         return self.hole_radius + self.ring_thickness
 
     @property
@@ -265,6 +268,7 @@ class SceneConfig:
         return self.grip_lateral_stiffness is not None or self.grip_angular_stiffness is not None
 
     def replace(self, **changes: object) -> "SceneConfig":
+        """A copy with ``changes`` applied (validated like a new config)."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:

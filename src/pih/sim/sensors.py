@@ -71,8 +71,9 @@ class ForceTorqueSensor:
         return np.concatenate([data.sensordata[self._force], data.sensordata[self._torque]])
 
     def measure(self, wrench: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """What the sensor reports for a true ``wrench`` (6,): bias, noise drawn from ``rng``
-        (no draw when the noise is off), then saturation at :data:`RANGE`."""
+        """What the sensor reports for a true ``wrench`` (6,) (fx, fy, fz N; tx, ty, tz N*m, sensor
+        frame, axes parallel to the base frame): bias, noise drawn from ``rng`` (no draw when the
+        noise is off), then saturation at :data:`RANGE`; the reading (6,) in the same units and frame."""
         reading = wrench + self._bias
         if self._noisy:
             reading = reading + rng.normal(0.0, 1.0, 6) * self._std

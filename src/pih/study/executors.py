@@ -155,13 +155,17 @@ class LocalExecutor:
         return self.workers
 
     def submit(self, run: TaskRun) -> Future:
+        """Start ``run`` in the process pool; its future."""
         return self._pool.submit(execute, replace(run, executor="local"))
 
     def wait_any(self, handles: list[Future]) -> list[tuple[Future, dict | None, BaseException | None]]:
+        """Wait until at least one of ``handles`` finishes; per finished one (handle, result or None,
+        error or None)."""
         done, _ = wait(handles, return_when=FIRST_COMPLETED)
         return [(f, None if f.exception() else f.result(), _explain(f.exception())) for f in done]
 
     def close(self, abort: bool = False) -> None:
+        """Shut the pool down: wait for running tasks, or (``abort``) kill the workers."""
         if abort:
             processes = list(getattr(self._pool, "_processes", {}).values())
             self._pool.shutdown(wait=False, cancel_futures=True)
@@ -210,12 +214,14 @@ class RayExecutor:
         return largest_node_cpus(self._ray.nodes())
 
     def submit(self, run: TaskRun) -> Any:
+        """Start ``run`` as a Ray task asking for its cores (at most the largest live node's); its object ref."""
         nodes = self._ray.nodes()
         cores = max(1, min(run.cores, largest_node_cpus(nodes) or run.cores))
         check_schedulable(run.task.name, {"CPU": cores}, nodes)
         return self._remote.options(num_cpus=cores).remote(replace(run, executor="ray", cores=cores))
 
     def wait_any(self, handles: list[Any]) -> list[tuple[Any, dict | None, BaseException | None]]:
+        """Wait until one of ``handles`` finishes; per finished one (handle, result or None, error or None)."""
         done, _ = self._ray.wait(handles, num_returns=1)
         out = []
         for ref in done:
@@ -226,6 +232,7 @@ class RayExecutor:
         return out
 
     def close(self, abort: bool = False) -> None:
+        """Shut Ray down if this executor started it."""
         if self._started:
             self._ray.shutdown()
 

@@ -47,10 +47,12 @@ class PaperRow:
 
     @property
     def horizon(self) -> int:
+        """The row's K (the ID's first number)."""
         return int(self.network_id.split(".")[0])
 
     @property
     def controller(self) -> str:
+        """The row's controller name (the ID's second number, in :data:`CONTROLLER_ORDER`)."""
         return CONTROLLER_ORDER[int(self.network_id.split(".")[1]) - 1]
 
 

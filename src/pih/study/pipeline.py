@@ -68,6 +68,7 @@ class StudyRun:
     seconds: float
 
     def line(self) -> str:
+        """One line: table rows and where, tasks run and reused, seconds."""
         return (f"{len(self.rows)} table rows in {self.root / 'table.md'}; ran {len(self.ran)} task(s), "
                 f"reused {len(self.reused)} from the cache, {self.seconds:.0f} s")
 
@@ -219,7 +220,8 @@ def time_by_kind(graph: Graph, markers: Mapping[str, dict]) -> dict[str, dict]:
 
 
 def study_answers(evals: report.Evals, settings: StudySettings) -> list:
-    """The paper's questions (paired) and, with confounder rows, the confounder comparisons."""
+    """The paper's questions (paired), with confounder rows the confounder comparisons, and the
+    questions of the settings' remedies."""
     from pih.study.presets import CONFOUNDER_CONTROLLERS
     from pih.study.questions import answers, confounder_questions, paper_questions
 

@@ -186,6 +186,7 @@ class Replayer:
         return np.stack(wrist), np.stack(outside)
 
     def close(self) -> None:
+        """Close the env and the outside camera."""
         self.env.close()
         self._outside.close()
 

@@ -100,6 +100,7 @@ class StudySettings:
         return self.confounder_encoders + extra
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (study.json, results.json ``settings``); ``conditions`` only when not ``ideal``."""
         d = dataclasses.asdict(self)
         d["trajectory_offset"] = list(self.trajectory_offset)
         d["confounder_encoders"] = list(self.confounder_encoders)

@@ -47,12 +47,14 @@ class Side:
     protocol: str = "paper"
 
     def resolved(self) -> tuple[str, str]:
+        """``(network ID, protocol)``, ``paper`` resolved to the base row's own protocol (random or fixed)."""
         if self.protocol != "paper":
             return self.network_id, self.protocol
         base = self.network_id.split("@")[0]
         return self.network_id, "random" if paper_row(base).goal_independent else "fixed"
 
     def label(self) -> str:
+        """The network ID, with the protocol in brackets when it is not the paper's."""
         nid, protocol = self.resolved()
         return nid if self.protocol == "paper" else f"{nid} ({protocol})"
 
@@ -78,6 +80,9 @@ class Answer:
     used_pairs: tuple[tuple[str, str], ...]
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (results.json ``answers``): the question's fields, ``network_pairs`` (the
+        ``[a, b]`` network labels pooled), ``verdict`` and the effect's fields
+        (:meth:`pih.study.stats.PairedEffect.to_dict`: ``pairs`` is their count)."""
         q = self.question
         return {"question": q.question, "label": q.label, "claim": q.claim, "scope": q.scope, "sign": q.sign,
                 "network_pairs": [list(p) for p in self.used_pairs], "verdict": self.verdict, **self.effect.to_dict()}

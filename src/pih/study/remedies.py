@@ -95,6 +95,7 @@ def parse_remedies(text: str | None) -> tuple[str, ...]:
 
 
 def get_remedy(name: str) -> Remedy:
+    """The remedy called ``name``; :class:`PihError` naming the valid ones otherwise."""
     try:
         return REMEDIES[name]
     except KeyError:

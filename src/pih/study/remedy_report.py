@@ -15,10 +15,12 @@ REMEDY_TAG = "@remedy-"
 
 
 def is_remedy_row(row: Row) -> bool:
+    """Whether ``row`` is a remedy row (ID ``<id>@remedy-<name>``)."""
     return REMEDY_TAG in row.network_id
 
 
 def remedy_name(row: Row) -> str:
+    """The remedy name of a remedy row's ID."""
     return row.network_id.split(REMEDY_TAG, 1)[1]
 
 

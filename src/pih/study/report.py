@@ -81,19 +81,24 @@ class Pooled:
                    float(np.mean(steps)) if steps else None)
 
     def paper_percent(self, grade: str) -> float:
+        """Percent of episodes with the paper's grade ``grade``."""
         return 100.0 * self.paper_counts.get(grade, 0) / self.n if self.n else 0.0
 
     def stop_percent(self) -> float:
+        """Percent of episodes the protective stop ended."""
         return 100.0 * self.stops / self.n if self.n else 0.0
 
     def percent(self, outcome: str) -> float:
+        """Percent of episodes with our outcome ``outcome``."""
         return 100.0 * self.counts[outcome] / self.n if self.n else 0.0
 
     def full_ci(self) -> tuple[float, float]:
+        """Wilson 95 % interval of the full-insertion rate, percent."""
         lo, hi = wilson_interval(self.counts["full"], self.n)
         return 100.0 * lo, 100.0 * hi
 
     def seed_std(self) -> float | None:
+        """Sample standard deviation of the per-seed full-insertion rates (points); None below two seeds."""
         k = len(self.per_seed_full)
         if k < 2:
             return None
@@ -101,6 +106,7 @@ class Pooled:
         return math.sqrt(sum((x - mean) ** 2 for x in self.per_seed_full) / (k - 1))
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (results.json rows' ``ours`` / ``random_hole``); rates in percent, forces in N."""
         lo, hi = self.full_ci()
         mean, _ = seed_mean_std(list(self.per_seed_full))
         return {"n": self.n, "counts": dict(self.counts), "percent": {o: self.percent(o) for o in OUTCOMES},
@@ -132,6 +138,7 @@ class Row:
     """Each seed's 1-step test-split loss (mm^2) of the trained network (comparable across K)."""
 
     def to_dict(self) -> dict:
+        """JSON-ready dict (one entry of results.json ``rows``)."""
         return {
             "network_id": self.network_id, "description": self.description, "controller": self.controller,
             "horizon": self.horizon, "goal_independent": self.goal_independent, "protocol": self.protocol,
@@ -151,12 +158,14 @@ class Evals:
     """Training seed of each record, in the order of ``by_network``."""
 
     def add(self, network: str, protocol: str, record: dict, seed: int | None = None) -> None:
+        """Add ``record`` under ``network`` and ``protocol``, with its training seed (default: its position)."""
         records = self.by_network.setdefault(network, {}).setdefault(protocol, [])
         seeds = self.seeds.setdefault((network, protocol), [])
         records.append(record)
         seeds.append(len(records) - 1 if seed is None else int(seed))
 
     def get(self, network: str, protocol: str) -> list[dict]:
+        """The records of ``network`` under ``protocol`` (empty when there are none)."""
         return self.by_network.get(network, {}).get(protocol, [])
 
     def outcomes(self, network: str, protocol: str) -> dict[int, np.ndarray]:
@@ -420,6 +429,7 @@ def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str,
 
 
 def default_notes(episodes: int, seeds: int) -> list[str]:
+    """The notes under the table: how rows pool seeds and insertions, what the brackets are."""
     return [
         f"Each row pools {seeds} training seed(s) x {episodes} insertions; brackets: Wilson 95% interval"
         + ("; per seed: each training seed's full %, then their mean ± sample standard deviation." if seeds > 1 else "."),

@@ -72,10 +72,12 @@ class Page:
 
 
 def esc(x: Any) -> str:
+    """``x`` as HTML-escaped text (quotes too)."""
     return html.escape(str(x), quote=True)
 
 
 def data_uri(payload: bytes, mime: str) -> str:
+    """``payload`` as a ``data:`` URI of type ``mime`` (base64)."""
     return f"data:{mime};base64,{base64.b64encode(payload).decode('ascii')}"
 
 
@@ -194,6 +196,7 @@ def _header(names: Sequence[str | tuple[str, str]]) -> str:
 
 
 def table2(rows: Sequence[Row], clips: Mapping[str, RowClips]) -> str:
+    """The HTML of Table 2 beside ours, one row per network, with links to its playback."""
     body = "".join(table2_row(i, r, clips.get(r.network_id)) for i, r in enumerate(rows))
     return (f'<div class="scroll"><table id="table2" class="sortable">{_header(TABLE2_HEADER)}'
             f"<tbody>{body}</tbody></table></div>")
@@ -226,6 +229,7 @@ def interval_svg(effect: float, low: float, high: float, span: float = 100.0) ->
 
 
 def answers_table(answers: Sequence[Any]) -> str:
+    """The HTML table of the paired answers: effect (points), interval drawing, verdict."""
     if not answers:
         return "<p>No question could be answered: its networks were not all evaluated.</p>"
     lines, span = [], interval_span(answers)
@@ -246,6 +250,7 @@ def answers_table(answers: Sequence[Any]) -> str:
 
 
 def comparisons_table(comps: Sequence[Comparison]) -> str:
+    """The HTML table of the pooled rates (full insertion, %, Wilson intervals) beside the paper's."""
     if not comps:
         return ""
     lines = []
@@ -264,6 +269,7 @@ def comparisons_table(comps: Sequence[Comparison]) -> str:
 
 # ---------------------------------------------------------------------------------------- figures
 def figures_section(figures: Mapping[str, Path]) -> str:
+    """The figures (PNG files by title) as inline images."""
     known = dict(FIGURES)
     order = [n for n, _ in FIGURES if n in figures] + sorted(n for n in figures if n not in known)
     if not order:
@@ -376,6 +382,7 @@ def player(clip: Clip) -> str:
 
 
 def playback_section(rows: Sequence[Row], clips: Mapping[str, RowClips], note: str) -> str:
+    """The played-back episodes per row (or ``note`` when there are none)."""
     if note:
         return f'<p class="note">No playback: {esc(note)}.</p>'
     parts = []

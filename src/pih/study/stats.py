@@ -88,6 +88,8 @@ class PairedEffect:
         return self.pairs * self.seeds * self.initial_conditions
 
     def to_dict(self) -> dict:
+        """JSON-ready dict: the effect and ``ci95`` (points), the counts, McNemar's p, and the names
+        of the interval and the test."""
         return {"effect": self.effect, "ci95": [self.low, self.high], "pairs": self.pairs, "seeds": self.seeds,
                 "initial_conditions": self.initial_conditions, "n": self.n, "a_full": self.a_full,
                 "b_full": self.b_full, "a_only": self.a_only, "b_only": self.b_only, "p_exact": self.p_exact,
@@ -135,7 +137,9 @@ def mcnemar_exact(a_only: int, b_only: int) -> float:
 
 
 def paired_effect(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES) -> PairedEffect:
-    """Everything the report says about one paired comparison of ``a`` against ``b``."""
+    """Everything the report says about one paired comparison of ``a`` against ``b``: 0/1 full
+    insertions ``(P, S, N)`` or ``(S, N)`` as :func:`paired_bootstrap` takes them; the effect and
+    its interval in points, McNemar's discordant counts and exact p."""
     a, b = _as_pairs(a, b)
     effect, low, high = paired_bootstrap(a, b, resamples)
     a_only, b_only = int(((a == 1) & (b == 0)).sum()), int(((a == 0) & (b == 1)).sum())

@@ -122,6 +122,7 @@ class Graph:
     tasks: dict[str, Task] = field(default_factory=dict)
 
     def add(self, task: Task) -> Task:
+        """Add ``task`` after its deps (which must be in the graph already); returns it. ``ValueError`` otherwise."""
         missing = [d for d in task.deps if d not in self.tasks]
         if missing or task.name in self.tasks:
             raise ValueError(f"task {task.name}: duplicate or unknown deps {missing}")
@@ -380,12 +381,15 @@ class Store:
 
     @property
     def folder(self) -> Path:
+        """The store's folder, ``<root>/.tasks``."""
         return self.root / STORE
 
     def marker(self, name: str) -> Path:
+        """The done marker file of task ``name``."""
         return self.folder / f"{safe_name(name)}.json"
 
     def started(self, name: str) -> Path:
+        """The started marker file of task ``name``."""
         return self.folder / f"{safe_name(name)}.started.json"
 
     def read_marker(self, name: str) -> dict | None:
@@ -404,12 +408,14 @@ class Store:
         return self.output_exists(task, marker)
 
     def output_exists(self, task: Task, marker: Mapping[str, Any]) -> bool:
+        """Whether the task's output (its folder, or the path its result names) is still there."""
         if task.output:
             return (self.root / task.output).exists()
         path = (marker.get("result") or {}).get("path")
         return path is None or Path(path).exists()
 
     def started_key(self, name: str) -> str | None:
+        """The key recorded in ``name``'s started marker, or None."""
         try:
             return json.loads(self.started(name).read_text()).get("key")
         except (OSError, json.JSONDecodeError, AttributeError):
@@ -473,13 +479,16 @@ class Context:
 
     @property
     def params(self) -> Mapping[str, Any]:
+        """The task's parameters."""
         return self.run.task.params
 
     @property
     def cores(self) -> int:
+        """Cores the task may use."""
         return self.run.cores
 
     def input(self, name: str) -> Path:
+        """The output path of dependency ``name``."""
         return self.run.inputs[name]
 
 
@@ -488,6 +497,7 @@ KINDS: dict[str, Callable[[Context], dict]] = {}
 
 
 def kind(name: str) -> Callable[[Callable[[Context], dict]], Callable[[Context], dict]]:
+    """Decorator: register the function as the task kind ``name`` in :data:`KINDS`."""
     def register(fn: Callable[[Context], dict]) -> Callable[[Context], dict]:
         KINDS[name] = fn
         return fn

@@ -67,10 +67,12 @@ class LeRobotSource:
 
     @property
     def fps(self) -> int:
+        """Frames per second of the dataset (info.json ``fps``)."""
         return int(self.info["fps"])
 
     @property
     def image_size(self) -> int:
+        """Side of the (square) wrist images, pixels (the image feature's shape)."""
         return int(self.info["features"][self.image_key]["shape"][0])
 
     @property
@@ -84,10 +86,12 @@ class LeRobotSource:
         return set(self.episodes[0]) if self.episodes else set()
 
     def data_path(self, row: dict[str, Any]) -> Path:
+        """The data parquet file that holds episode ``row`` (a row of the episodes parquet)."""
         return self.root / str(self.info["data_path"]).format(
             chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
 
     def video_path(self, row: dict[str, Any]) -> Path:
+        """The MP4 file that holds episode ``row``'s wrist frames."""
         return self.root / str(self.info["video_path"]).format(
             video_key=self.image_key, chunk_index=int(row[L.video_column(self.image_key, "chunk_index")]),
             file_index=int(row[L.video_column(self.image_key, "file_index")]))
@@ -106,6 +110,7 @@ class ImportSummary:
     seconds: float
 
     def line(self) -> str:
+        """One line: episodes per outcome, samples, the file written and its size, the split sizes, seconds."""
         outcomes = ", ".join(f"{k} {v}" for k, v in self.outcomes.items())
         splits = "/".join(str(self.splits[s]) for s in SPLITS)
         return (f"{self.episodes} episodes ({outcomes}), {self.frames} samples -> {self.out} "

@@ -145,6 +145,7 @@ class VideoReader:
                        "the episodes metadata and the video disagree")
 
     def close(self) -> None:
+        """Close the open video file, if any."""
         if self._container is not None:
             self._container.close()
             self._container, self._path = None, None
