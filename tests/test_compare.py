@@ -143,6 +143,28 @@ def test_each_training_seed_of_each_cell_is_checked_and_an_unpaired_cell_is_left
     assert c.pooled_rows == ("1.1",) and c.pooled.n == 2 * EPISODES
 
 
+def test_rows_and_verdicts_only_one_study_has_are_named_not_dropped(tmp_path: Path) -> None:
+    """A study with remedy rows against one without (`pih reproduce --remedies all` against a plain
+    run): the report says which rows and verdicts had no counterpart instead of leaving them out
+    silently ("0 of N verdicts moved" over B's verdicts alone reads as if A's others were compared)."""
+    from pih.study.compare import comparison_markdown
+
+    outcomes = _rng_outcomes(6)
+    extra = {("1.1@remedy-dart", "random", s): [1] * EPISODES for s in (0, 1)}
+    a = load_study(_study(tmp_path / "a", {**outcomes, **extra},
+                          verdicts={"horizon": "undecided", "dart raises full insertion": "supported"}))
+    b = load_study(_study(tmp_path / "b", outcomes, verdicts={"horizon": "undecided"}))
+    c = compare_studies(a, b, resamples=100)
+    assert ("1.1@remedy-dart", "random") not in {x.cell for x in c.cells}
+    assert c.only_in == {"a": {"cells": ["1.1@remedy-dart (random)"], "verdicts": ["dart raises full insertion"]}}
+    md = comparison_markdown(c)
+    assert "Only in A, not compared (1 cell): 1.1@remedy-dart (random)" in md, "a row only A has is not named"
+    assert "Only in A, not compared (1 verdict): dart raises full insertion" in md, "a verdict only A has is not named"
+    assert c.line().endswith("0 of 1 verdicts moved; only A has 1 cell(s) and 1 verdict(s) (not compared)")
+    assert comparison_json(c)["only_in"] == c.only_in
+    assert compare_studies(b, b, resamples=100).only_in == {}
+
+
 def test_the_pool_holds_each_row_under_its_paper_protocol_only(tmp_path: Path) -> None:
     """A goal-independent row evaluated at the fixed hole too (a re-test) is a cell of its own,
     not a second pair in the pool."""

@@ -284,6 +284,23 @@ def test_resume_with_other_settings_is_refused(demos: Path, tmp_path: Path) -> N
         train(_cfg(demos, run, "eef", epochs=1, lr=0.5, resume=True), progress=False)
 
 
+def test_resume_with_the_same_weights_file_by_another_path_is_accepted(demos: Path, tmp_path: Path) -> None:
+    """`--encoder-weights FILE` named another way (absolute against relative, another cwd) is the same
+    encoder (its weights_id is the file's hash): a resume is not refused for the spelling, as it is
+    not for --data (catches the path string compared on resume)."""
+    from safetensors.torch import save_file
+
+    from pih.policies.pretrain import encoder_state, make_model
+
+    torch.manual_seed(0)
+    weights = tmp_path / "w.safetensors"
+    save_file(encoder_state(make_model()), str(weights))
+    (tmp_path / "sub").mkdir()
+    run = train(_cfg(demos, tmp_path / "run", "resnet+ft", epochs=1, encoder_weights=str(weights)), progress=False)
+    same_file = str(tmp_path / "sub" / ".." / "w.safetensors")
+    assert train(_cfg(demos, run, "resnet+ft", epochs=1, encoder_weights=same_file, resume=True), progress=False) == run
+
+
 def test_existing_output_is_refused_unless_forced(demos: Path, tmp_path: Path) -> None:
     run = train(_cfg(demos, tmp_path / "run", "eef", epochs=1), progress=False)
     with pytest.raises(PihError, match="already exists.*--resume.*--force"):

@@ -539,8 +539,14 @@ def _loss_record(cfg: TrainConfig) -> dict:
                         "masked at episode ends"}
 
 
+_COMPARED_BY_CONTENT = ("encoder_weights", "eef")
+"""Paths a resume compares by what they hold (``weights_id``, the EEf's ``model_sha256``), not by
+how they are spelled: the same file named from another folder is the same run."""
+
+
 def _comparable(header: dict) -> dict:
-    tc = {k: v for k, v in header["train_config"].items() if k not in _NOT_COMPARED_ON_RESUME}
+    tc = {k: v for k, v in header["train_config"].items()
+          if k not in _NOT_COMPARED_ON_RESUME and k not in _COMPARED_BY_CONTENT}
     eef = header.get("eef") or {}
     return {"train_config": tc, "fingerprint": header["dataset"]["fingerprint"],
             "weights_id": (header.get("encoder") or {}).get("weights_id"), "eef": eef.get("model_sha256")}

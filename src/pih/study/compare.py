@@ -131,6 +131,10 @@ class StudyComparison:
     """Every network row under its paper protocol (the expert left out), pooled: B - A."""
     pooled_rows: tuple[str, ...]
     verdicts: list[VerdictMove]
+    only_in: dict[str, dict[str, list[str]]] = dataclasses.field(default_factory=dict)
+    """What one study has and the other does not, so nothing is compared: ``only_in["a"]["cells"]``
+    (``row (protocol)``) and ``["verdicts"]`` (``topic: question``), likewise for ``"b"``; sides with
+    nothing of their own are left out."""
 
     def line(self) -> str:
         """One summary line."""
@@ -138,8 +142,10 @@ class StudyComparison:
         if self.pooled is None:
             return f"{len(self.cells)} cells paired; nothing to pool"
         p = self.pooled
+        alone = "".join(f"; only {side.upper()} has {len(d.get('cells', []))} cell(s) and "
+                        f"{len(d.get('verdicts', []))} verdict(s) (not compared)" for side, d in self.only_in.items())
         return (f"B - A {p.effect:+.1f} points [{p.low:+.1f}, {p.high:+.1f}] over {p.n} paired insertions "
-                f"({len(self.pooled_rows)} rows, paper protocol); {moved} of {len(self.verdicts)} verdicts moved")
+                f"({len(self.pooled_rows)} rows, paper protocol); {moved} of {len(self.verdicts)} verdicts moved{alone}")
 
 
 def _paired(xa: Mapping[int, list[dict]], xb: Mapping[int, list[dict]]) -> tuple[list[int], str | None]:
@@ -198,7 +204,15 @@ def compare_studies(a: StudyResults, b: StudyResults, resamples: int = stats.RES
     moves = [VerdictMove(key[0], key[1], str(va.get("scope", "")), str(va["verdict"]), str(b.verdicts[key]["verdict"]),
                          movement(str(va["verdict"]), str(b.verdicts[key]["verdict"])))
              for key, va in a.verdicts.items() if key in b.verdicts]
-    return StudyComparison(a, b, changed, cells, unpaired, pooled, tuple(c[0] for c in pooled_cells), moves)
+    only_in = {}
+    for side, mine, theirs in (("a", a, b), ("b", b, a)):
+        d = {"cells": [f"{row} ({protocol})" for row, protocol in sorted(set(mine.episodes) - set(theirs.episodes))],
+             "verdicts": [f"{topic}: {label}" if topic else label for topic, label in mine.verdicts
+                          if (topic, label) not in theirs.verdicts]}
+        d = {k: v for k, v in d.items() if v}
+        if d:
+            only_in[side] = d
+    return StudyComparison(a, b, changed, cells, unpaired, pooled, tuple(c[0] for c in pooled_cells), moves, only_in)
 
 
 def _loss_cell(c: CellChange) -> str:
@@ -238,6 +252,10 @@ def comparison_markdown(c: StudyComparison) -> str:
         out += [f"| {v.question} | {v.label} | {v.scope} | {v.a} | {v.b} | {v.move} |" for v in c.verdicts]
     if c.unpaired:
         out += ["", "Not paired (left out): " + "; ".join(c.unpaired)]
+    for side, d in c.only_in.items():
+        for what, names in d.items():
+            out += ["", f"Only in {side.upper()}, not compared ({len(names)} {what[:-1]}{'s' if len(names) > 1 else ''}): "
+                    + "; ".join(names)]
     return "\n".join(out) + "\n"
 
 
@@ -251,5 +269,5 @@ def comparison_json(c: StudyComparison) -> dict:
         "cells": [{"row": x.cell[0], "protocol": x.cell[1], "paper_protocol": x.paper_protocol,
                    "b_minus_a": x.effect.to_dict(), "test_loss_1step": {"a": x.loss_a, "b": x.loss_b}}
                   for x in c.cells],
-        "verdicts": [dataclasses.asdict(v) for v in c.verdicts], "unpaired": c.unpaired,
+        "verdicts": [dataclasses.asdict(v) for v in c.verdicts], "unpaired": c.unpaired, "only_in": c.only_in,
     }
