@@ -23,6 +23,9 @@ QUICK = ("env", "encoder", "collect", "arm6", "policy", "train", "startup")
 
 
 def main(argv: list[str]) -> int:
+    if argv and argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        return 0
     names = list(QUICK) if argv == ["--quick"] else argv or list(BENCHMARKS)
     unknown = sorted(set(names) - set(BENCHMARKS))
     if unknown:
