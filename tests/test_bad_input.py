@@ -198,7 +198,7 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "chunk-decay-with-receding": (_train("{i.demos}", "--chunk", "3", "--chunk-exec", "receding", "--chunk-decay", "1"),
                                   "receding horizon takes none", None),
     "augment-pad-without-augment": (_train("{i.demos}", "--augment-pad", "8"),
-                                    "augment copies and augment pad need augment shift", None),
+                                    "--augment-copies and --augment-pad need --augment shift", None),
     "chunk-with-horizon-2": (_train("{i.demos}", "--horizon", "2", "--chunk", "3"),
                              "chunk 3 with horizon 2 is refused: a chunked head predicts its own window", None),
     "out-is-a-file-train": (lambda i: _train("{i.demos}", "--out", _file(i, "run", "keep me"))(i),

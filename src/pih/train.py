@@ -163,8 +163,6 @@ class TrainConfig:
             (self.augment in AUGMENTATIONS, f"augment must be one of {', '.join(AUGMENTATIONS)}, not {self.augment!r}"),
             (self.augment_copies >= 1, f"augment copies must be >= 1, not {self.augment_copies}"),
             (0 <= self.augment_pad <= MAX_PAD, f"augment pad must be 0 to {MAX_PAD} pixels, not {self.augment_pad}"),
-            (self.augment != "none" or (self.augment_copies, self.augment_pad) == (DEFAULT_COPIES, DEFAULT_PAD),
-             "augment copies and augment pad need augment shift (without it nothing is shifted)"),
             *self._chunk_checks(),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]

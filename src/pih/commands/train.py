@@ -110,6 +110,10 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
     from pih.train import TrainConfig
 
     given = {k: getattr(args, k) for k in _OPTIONAL if getattr(args, k) is not None}
+    if given.get("augment", "none") == "none" and ({"augment_copies", "augment_pad"} & given.keys()):
+        from pih.errors import PihError
+
+        raise PihError("--augment-copies and --augment-pad need --augment shift (without it nothing is shifted)")
     return TrainConfig(data=args.data, controller=args.controller, out=args.out,
                        finetune=getattr(args, "finetune", False), resume=getattr(args, "resume", False),
                        force=getattr(args, "force", False), encoder_store=args.encoder_store, **given)
