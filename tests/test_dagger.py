@@ -13,6 +13,7 @@ import pytest
 from pih.dagger import DAGGER_FILE, DaggerConfig, read_rollouts, rollout_seed, rollouts, run_dagger
 from pih.data.demos import open_demos
 from pih.data.schema import SPLITS
+from pih.errors import PihError
 from pih.force_expert import ExpertInput, ForceAwareConfig, label
 from pih.train import TrainConfig, train
 
@@ -168,3 +169,89 @@ def test_a_missing_demo_file_is_one_line_and_writes_nothing(tmp_path: Path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert not out.exists()
+
+
+# ------------------------------------------------------------------------------------ killed runs
+def _one_short_round(dagger_run: DaggerConfig, out: Path, **changes) -> DaggerConfig:
+    """One round of one 4-step rollout on the fixture's finished round 0."""
+    return dataclasses.replace(dagger_run, out=out, rounds=1, episodes=1, batch=1, max_steps=4,
+                               round0=dagger_run.out / "round_0", **changes)
+
+
+def _train(cfg: TrainConfig, progress: bool) -> Path:
+    return train(cfg, progress=False)
+
+
+def test_a_round_killed_while_retraining_is_redone_with_the_same_rollouts(dagger_run: DaggerConfig,
+                                                                          real_demos: Path, tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kill in round 1's training, after its epochs and before summary.json (the run folder
+    holds a config and a checkpoint), leaves data_1.hdf5 whole and dagger.json at round 0; the rerun
+    trains that round again and finishes it, on the same rollouts."""
+    import pih.train as train_mod
+
+    cfg = _one_short_round(dagger_run, tmp_path / "d")
+
+    def killed(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(train_mod, "_finish", killed)
+        with pytest.raises(KeyboardInterrupt):
+            run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+    assert (cfg.out / "round_1" / "config.json").is_file() and not (cfg.out / "round_1" / "summary.json").exists()
+    assert [r["round"] for r in json.loads((cfg.out / DAGGER_FILE).read_text())["rounds"]] == [0]
+    first = read_rollouts(cfg.out / "data_1.hdf5", real_demos)
+    record = run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+    assert [r["round"] for r in record["rounds"]] == [0, 1] and (cfg.out / "round_1" / "summary.json").is_file()
+    again = read_rollouts(cfg.out / "data_1.hdf5", real_demos)
+    assert len(first) == len(again) == 1
+    for key in ("ee", "actions", "executed_actions"):
+        np.testing.assert_array_equal(getattr(again[0], key), getattr(first[0], key))
+    assert not list(cfg.out.glob(".tmp-*")) and not list((cfg.out / "round_1").glob(".tmp-*"))
+
+
+def test_a_rerun_with_other_rollout_settings_does_not_pass_off_the_old_round(dagger_run: DaggerConfig,
+                                                                             tmp_path: Path) -> None:
+    """A finished round is kept only for the settings it was rolled out with: a rerun with another
+    beta is refused in one line naming it (dagger.json never claims settings its data were not
+    drawn with), and nothing of the first run changes; more rounds with the same settings continue."""
+    first = _one_short_round(dagger_run, tmp_path / "d")
+    run_dagger(first, workers=1, progress=False, train_fn=_train)
+    before = {p.name: p.read_bytes() for p in first.out.iterdir() if p.is_file()}
+    with pytest.raises(PihError, match=r"cannot continue the DAgger run in .*\(beta 0.5 -> 0.9\); choose another"):
+        run_dagger(dataclasses.replace(first, beta=0.9), workers=1, progress=False, train_fn=_train)
+    assert {p.name: p.read_bytes() for p in first.out.iterdir() if p.is_file()} == before
+    with open_demos(first.out / "data_1.hdf5") as agg:
+        assert json.loads(agg.attrs["dagger"])["beta"] == json.loads((first.out / "dagger.json").read_text())[
+            "settings"]["beta"] == 0.5
+
+
+def test_a_rerun_removes_the_temporary_aggregate_a_killed_write_left(dagger_run: DaggerConfig,
+                                                                      tmp_path: Path) -> None:
+    """A SIGKILL while data_1.hdf5 is written leaves its temporary file (an HDF5 file the size of
+    demos + rollouts); the rerun deletes it, as pih train deletes its run folder's."""
+    cfg = _one_short_round(dagger_run, tmp_path / "d")
+    cfg.out.mkdir(parents=True)
+    stale = cfg.out / ".tmp-data_1.hdf5.k1lled"
+    stale.write_bytes(b"\x89HDF\r\n\x1a\n half an aggregate")
+
+    def killed(cfg: TrainConfig, progress: bool) -> Path:  # stop at the retraining: the rollouts are written
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_dagger(cfg, workers=1, progress=False, train_fn=killed)
+    assert (cfg.out / "data_1.hdf5").is_file()
+    assert not stale.exists()
+
+
+def test_an_out_folder_that_is_not_a_dagger_run_keeps_its_files(dagger_run: DaggerConfig, tmp_path: Path) -> None:
+    """``--out`` naming an existing folder pih dagger did not write (here one already holding a
+    ``data_1.hdf5``) is refused in one line naming what it holds, before anything is written."""
+    cfg = _one_short_round(dagger_run, tmp_path / "mine")
+    cfg.out.mkdir()
+    (cfg.out / "data_1.hdf5").write_bytes(b"someone else's file")
+    with pytest.raises(PihError, match=r"is not a pih dagger folder \(no dagger.json; it holds data_1.hdf5\)"):
+        run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+    assert sorted(p.name for p in cfg.out.iterdir()) == ["data_1.hdf5"]
+    assert (cfg.out / "data_1.hdf5").read_bytes() == b"someone else's file"

@@ -676,3 +676,60 @@ def test_frames_per_second_is_the_control_rate_and_must_be_whole() -> None:
     assert [fps_of(EnvConfig(control_period=p)) for p in (0.05, 0.1, 0.02)] == [20, 10, 50]
     with pytest.raises(PihError, match="control_period 0.03 s gives 33.3333"):
         fps_of(EnvConfig(control_period=0.03))
+
+
+# ------------------------------------------------------------------ killed writes
+def _killed_at_the_second(real):
+    """``real`` for the first call, then a KeyboardInterrupt: the command killed mid-write."""
+    calls = []
+
+    def call(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+    return call
+
+
+@pytest.mark.parametrize("command", ["export-dataset", "import-dataset"])
+def test_a_write_killed_midway_leaves_nothing_under_the_final_name_and_a_rerun_writes_it_whole(
+        command: str, demos: Path, exported: Path, source: dict, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """Killed after the first episode: no ``--out`` (no half dataset a later step could read),
+    no temporary folder or file beside it; the rerun writes the whole dataset."""
+    import pih.data.lerobot.reader as reader
+    import pih.data.lerobot.writer as writer
+
+    if command == "export-dataset":
+        data, out, module, name = demos, tmp_path / "ds", writer, "_write_episode"
+    else:
+        data, out, module, name = exported, tmp_path / "back.hdf5", reader, "_episode"
+    argv = [command, "--format", "lerobot", "--data", str(data), "--out", str(out), "--no-progress"]
+    with monkeypatch.context() as m:
+        m.setattr(module, name, _killed_at_the_second(getattr(module, name)))
+        assert main(argv) == 130  # Ctrl-C: cli.main's one line, then the cleanup the kill ran through
+    assert capsys.readouterr().err.endswith(f"pih {command}: interrupted; rerun the same command to start over\n")
+    assert list(tmp_path.iterdir()) == []
+    assert main(argv) == 0
+    if command == "export-dataset":
+        assert _info(out)["total_episodes"] == len(_episodes(out)) == len(source["order"])
+    else:
+        assert content_hash(out) == content_hash(demos)
+
+
+@pytest.mark.parametrize("command", ["export-dataset", "import-dataset"])
+def test_a_rerun_removes_what_a_killed_write_left_beside_out(command: str, demos: Path, exported: Path,
+                                                             tmp_path: Path) -> None:
+    """A SIGKILL mid-write (no ``finally`` runs) leaves the temporary dataset beside ``--out``; the
+    rerun, which starts over, deletes it."""
+    if command == "export-dataset":
+        data, out = demos, tmp_path / "ds"
+        stale = tmp_path / ".tmp-ds.k1lled"
+        (stale / "data" / "chunk-000").mkdir(parents=True)
+        (stale / "data" / "chunk-000" / "file-000.parquet").write_bytes(b"PAR1 half a file")
+    else:
+        data, out = exported, tmp_path / "back.hdf5"
+        stale = tmp_path / ".tmp-back.hdf5.k1lled"
+        stale.write_bytes(b"\x89HDF\r\n\x1a\n half a file")
+    assert main([command, "--format", "lerobot", "--data", str(data), "--out", str(out), "--no-progress"]) == 0
+    assert sorted(tmp_path.iterdir()) == [out]

@@ -189,3 +189,21 @@ def test_the_sweep_files_say_how_each_verdict_moved_against_the_first_condition(
     assert cells[ft][2] == "+66.7 [+66.7, +66.7] **supported**, appears |"
     line = SweepRun(tmp_path, (ideal, noise, tilt), 60.0).line()  # the nine controllers pooled, not the expert
     assert line.startswith("sweep of 3 conditions (ideal 33 %, noise 100 %, tilt 78 % full, goal-independent")
+
+
+def test_a_sweep_md_write_that_dies_midway_keeps_the_previous_table(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A reader never sees half a sweep.md: when its write fails once the file is open (here a
+    text the encoder refuses at its end, as a kill or a full disk would stop it), the previous
+    table stays whole and no temporary file is left."""
+    import pih.study.sweep as sweep_mod
+
+    ids = (*SWEEP_NETWORKS, "expert")
+    results = [_condition("ideal", {n: 1 for n in ids}), _condition("noise", {n: 0 for n in ids})]
+    write_sweep(tmp_path, "smoke", results)
+    before = (tmp_path / "sweep.md").read_text()
+    monkeypatch.setattr(sweep_mod, "sweep_markdown", lambda *a: before + "\ud800")  # a lone surrogate: no UTF-8
+    with pytest.raises(UnicodeEncodeError):
+        write_sweep(tmp_path, "smoke", results)
+    assert (tmp_path / "sweep.md").read_text() == before
+    assert not list(tmp_path.glob(".tmp-*"))

@@ -316,6 +316,25 @@ def test_existing_output_is_refused_unless_forced(demos: Path, tmp_path: Path) -
     assert (other / "precious.txt").exists()
 
 
+@pytest.mark.parametrize("bad, message", [
+    ({"data": "missing.hdf5"}, "does not exist"), ({"horizon": 2}, "needs the EEf model"),
+    ({"controller": "resnet+ft", "encoder_weights": "missing.safetensors"}, "no such file"),
+], ids=["data", "eef", "weights"])
+def test_a_forced_run_that_is_refused_keeps_the_run_it_would_replace(demos: Path, tmp_path: Path, bad: dict,
+                                                                     message: str) -> None:
+    """--force replaces a run by a new one; a one-line refusal of the new one's inputs (a missing
+    file, --horizon 2 without --eef) replaces it by nothing: the old run stays as it was."""
+    run = train(_cfg(demos, tmp_path / "run", "eef", epochs=1), progress=False)
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    given = {"controller": "eef", **bad}
+    data = tmp_path / given.pop("data") if "data" in given else demos
+    if "encoder_weights" in given:
+        given["encoder_weights"] = str(tmp_path / given["encoder_weights"])
+    with pytest.raises(PihError, match=message):
+        train(_cfg(data, run, epochs=1, force=True, **given), progress=False)
+    assert run.is_dir() and {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
 def test_clear_errors(demos: Path, tmp_path: Path) -> None:
     with pytest.raises(PihError, match="unknown controller 'resnet\\+foo'; choose one of: resnet, "):
         train(_cfg(demos, tmp_path / "a", "resnet+foo"), progress=False)

@@ -20,7 +20,10 @@ COMMANDS = ("collect", "train", "dagger", "eval", "reproduce", "export", "export
 registers ``pih export-dataset``)."""
 
 RESUMABLE = ("collect", "train")
-"""Commands that continue an interrupted run with ``--resume`` (``reproduce`` resumes by rerunning)."""
+"""Commands that continue an interrupted run with ``--resume``."""
+
+CONTINUED_BY_RERUN = ("reproduce", "sweep", "dagger")
+"""Commands whose rerun keeps the finished work of an interrupted one (the rest start over)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -64,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pih {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        how = "rerun with --resume to continue" if args.command in RESUMABLE else "rerun the same command to continue"
+        how = ("rerun with --resume to continue" if args.command in RESUMABLE
+               else "rerun the same command to continue" if args.command in CONTINUED_BY_RERUN
+               else "rerun the same command to start over")
         print(f"pih {args.command}: interrupted; {how}", file=sys.stderr)
         return 130
 

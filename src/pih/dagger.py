@@ -20,7 +20,8 @@ In the aggregate a rollout episode's ``actions`` are the expert's labels for the
 mixture visited, ``executed_actions`` what was executed, ``outcome`` what the mixture achieved;
 the rollouts are in the ``train`` mask whatever their outcome (the labels are the expert's), the
 ``valid`` and ``test`` masks stay the demonstrations' so the losses of every round compare. A
-finished round is kept when the command is run again (the interrupted one is redone).
+finished round is kept when the command is run again with the same rollout settings (the
+interrupted one is redone; other settings are refused, :func:`_check_continuable`).
 
 Rollout episode ``i`` of round ``r`` resets the env and draws its mixture from a stream of
 ``(seed, r, i)`` only, so a round's data are the same for any number of workers.
@@ -31,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -275,7 +277,13 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
     demos_path = Path(cfg.train.data)
     open_demos(demos_path).close()  # a bad file fails here, before anything is written
     check_folder(out, "--out")
+    _check_continuable(out, cfg)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".tmp-*"):  # a killed aggregate write's temporary file holds nothing
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        else:
+            stale.unlink(missing_ok=True)
     record: dict[str, Any] = {"format": "pih-dagger", "format_version": 1, "settings": cfg.to_dict(),
                               "demos": str(demos_path), "rounds": []}
     data, added, previous = demos_path, [], out
@@ -318,6 +326,32 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
         })
         write_json(out / DAGGER_FILE, record)
     return record
+
+
+_NOT_COMPARED_ON_CONTINUE = ("rounds",)
+"""Settings a rerun in the same folder may change: more rounds continue the loop."""
+
+
+def _check_continuable(out: Path, cfg: DaggerConfig) -> None:
+    """:class:`PihError` unless ``out`` is new, empty, a DAgger run with ``cfg``'s rollout settings
+    (its finished rounds are kept: they must have been drawn as ``cfg`` would draw them), or a first
+    run killed in round 0 (only ``round_0/`` and temporary files); a folder pih dagger did not write
+    is never written into."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not (out / DAGGER_FILE).is_file():
+        foreign = sorted(p.name for p in out.iterdir() if p.name != "round_0" and not p.name.startswith(".tmp-"))
+        if foreign:
+            raise PihError(f"--out {out} is not a pih dagger folder (no {DAGGER_FILE}; it holds "
+                           f"{', '.join(foreign[:3])}); choose another --out")
+        return
+    before = read_json(out / DAGGER_FILE, what="DAgger record").get("settings") or {}
+    now = json.loads(json.dumps(cfg.to_dict()))  # as dagger.json holds it (tuples as lists)
+    changed = sorted(k for k in {**before, **now} if k not in _NOT_COMPARED_ON_CONTINUE and before.get(k) != now.get(k))
+    if changed:
+        moved = ", ".join(f"{k} {before.get(k)!r} -> {now.get(k)!r}" for k in changed)
+        raise PihError(f"cannot continue the DAgger run in {out}: its rounds were rolled out with other settings "
+                       f"({moved}); choose another --out")
 
 
 def _extend_features(tc: Any, demos_path: Path, progress: bool) -> None:

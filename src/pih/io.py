@@ -104,11 +104,17 @@ def _umask() -> int:
 
 
 def remove_stale(target: str | Path) -> int:
-    """Delete temporary files left by killed writes of ``target``; returns how many."""
+    """Delete temporary files (or folders, a dataset's) left by killed writes of ``target``;
+    returns how many."""
+    import shutil
+
     target = Path(target)
     stale = list(target.parent.glob(f".tmp-{target.name}.*")) if target.parent.is_dir() else []
     for path in stale:
-        path.unlink(missing_ok=True)
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
     return len(stale)
 
 

@@ -418,7 +418,10 @@ def train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, split:
 
 
 # --------------------------------------------------------------------------- run folder
-def _prepare_out_dir(cfg: TrainConfig) -> None:
+def _prepare_out_dir(cfg: TrainConfig) -> bool:
+    """Check ``cfg.out`` against resume/force and clean a killed write's leftovers; True when it
+    holds a run that ``--force`` replaces (deleted by the caller once every input has loaded, so a
+    refused new run never costs the old one)."""
     from pih.io import check_folder
 
     out = cfg.out
@@ -430,16 +433,16 @@ def _prepare_out_dir(cfg: TrainConfig) -> None:
             stale.unlink(missing_ok=True)
     occupied = out.is_dir() and any(out.iterdir())
     if not occupied:
-        return
+        return False
     if cfg.resume:
         if not (out / CONFIG_FILE).is_file():
             raise PihError(f"cannot resume {out}: it holds no {CONFIG_FILE} (not a pih run folder)")
-        return
+        return False
     if not cfg.force:
         raise PihError(f"{out} already exists; pass --resume to continue that run or --force to replace it")
     if not any((out / f).exists() for f in _RUN_FILES):
         raise PihError(f"{out} is not a pih run folder; refusing to delete it (choose another --out)")
-    shutil.rmtree(out)
+    return True
 
 
 def _load_eef(cfg: TrainConfig, env_config: dict) -> tuple[ControllerNet | None, dict | None]:
@@ -858,11 +861,13 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
     unavailable encoder weights. A finished run with ``resume=True`` is returned as it is.
     """
     spec = get_controller(cfg.controller)
-    _prepare_out_dir(cfg)
+    replace = _prepare_out_dir(cfg)
     dataset = feats.read_dataset(cfg.data, array_keys(spec, cfg))
     env_config = dataset.env_config
     eef_net, eef_record = _load_eef(cfg, env_config)
     weights = run_encoder_weights(cfg.encoder_weights, env_config, progress) if spec.image else None
+    if replace:  # every input has loaded: only now is the old run given up
+        shutil.rmtree(cfg.out)
     fingerprint = feats.dataset_fingerprint(cfg.data)
     header = _run_header(cfg, spec, fingerprint, weights, eef_record, env_config)
     resuming = cfg.resume and (cfg.out / CONFIG_FILE).is_file()

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from pih.errors import PihError
-from pih.io import write_json
+from pih.io import atomic_path, write_json
 from pih.study.paper_table import HORIZONS
 from pih.study.presets import StudySettings, resolve
 from pih.study.questions import Answer, Question, Side, answers
@@ -139,6 +139,9 @@ def run_sweep(preset: str, conditions: Sequence[str], root: Path, seeds: int | N
     check_folder(root, "--out")  # before the first condition's study starts
     start = time.perf_counter()
     root = Path(root).resolve()
+    for folder in (root, root / "figures"):  # a killed write of the sweep's own files leaves only these
+        for stale in folder.glob(".tmp-*"):
+            stale.unlink(missing_ok=True)
     results = []
     for name in conditions:
         s = condition_settings(preset, name, seeds, episodes, epochs)
@@ -190,7 +193,8 @@ def write_sweep(root: Path, preset: str, results: Sequence[ConditionResult]) -> 
         "questions": questions,
     }
     write_json(root / "sweep.json", doc)
-    (root / "sweep.md").write_text(sweep_markdown(results, questions))
+    with atomic_path(root / "sweep.md") as tmp:
+        tmp.write_text(sweep_markdown(results, questions))
     figure_conditions(results, root / "figures" / "conditions.png")
     return doc
 

@@ -43,7 +43,7 @@ from pih.data.schema import SPLITS, Episode, demo_index, demo_name
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.peg_in_hole import PHASES, EnvConfig
 from pih.errors import PihError
-from pih.io import new_file_path
+from pih.io import new_file_path, remove_stale
 
 FLOAT_DTYPES = ("float32", "float64", "float16")
 _DEMO_RE = re.compile(r"^demo_\d+$")
@@ -370,6 +370,7 @@ def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, 
     if int(seed) < 0:
         raise PihError(f"--seed must be >= 0, got {seed}")
     source = open_lerobot(data, image_key)
+    remove_stale(out)  # what a killed import left beside it: this one starts over
     attrs = _root_attrs(source, seed)
     use_splits = L.SPLIT_COLUMN in source.columns
     masks: dict[str, list[str]] = {s: [] for s in SPLITS}

@@ -50,6 +50,7 @@ from pih.data.lerobot.video import VideoWriter, video_info
 from pih.data.schema import SPLITS, Episode
 from pih.envs.peg_in_hole import EnvConfig
 from pih.errors import PihError
+from pih.io import remove_stale
 
 ROBOT_TYPE = "pih_mujoco"
 """info.json ``robot_type``: the simulated arm of :mod:`pih.sim`."""
@@ -102,6 +103,7 @@ def export_lerobot(data: str | Path, out: str | Path, repo_id: str | None = None
     out = Path(out)
     if out.exists():
         raise PihError(f"{out} already exists; choose a new --out folder (it is never overwritten)")
+    remove_stale(out)  # what a killed export left beside it: this one starts over
     with open_demos(data) as demos:
         fps = fps_of(demos.env_config)
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=_parent(out)))
