@@ -63,6 +63,7 @@ def test_same_content_whatever_the_workers(reference: Path, tmp_path: Path, monk
     summary = collect(tmp_path / "two.hdf5", EPISODES, seed=3, workers=2, progress=False)
     assert pools == [2]
     assert content_hash(summary.out) == content_hash(reference)
+    assert summary.out.read_bytes() == reference.read_bytes(), "the same bytes, so the same dataset fingerprint"
     other_seed = collect(tmp_path / "seed4.hdf5", 2, seed=4, workers=1, progress=False)
     with open_demos(other_seed.out) as a, open_demos(reference) as b:
         assert a.episode("demo_0").seed != b.episode("demo_0").seed
@@ -106,7 +107,7 @@ def test_resume_after_sigkill_equals_uninterrupted(reference: Path, tmp_path: Pa
     summary = collect(out, EPISODES, seed=3, workers=2, resume=True, progress=False)
     assert summary.reused == len(kept) - 1 and summary.discarded == 1 + len(temporary)
     assert summary.collected == EPISODES - summary.reused
-    assert content_hash(out) == content_hash(reference)
+    assert content_hash(out) == content_hash(reference) and out.read_bytes() == reference.read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == [out.name], "no shards or temporary files left"
 
 

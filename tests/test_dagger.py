@@ -109,7 +109,7 @@ def test_a_second_round_aggregates_every_rollout_so_far_from_the_previous_contro
         added = [n for n in agg.demos if n not in set(demos.demos)]
         assert agg.split("train") == demos.split("train") + added and len(added) == 2
         info = json.loads(agg.attrs["dagger"])
-    assert info["round"] == 2 and info["policy"] == str(cfg.out / "round_1")
+    assert info["round"] == 2 and info["policy"] == "round_1"
     assert record["rounds"][2]["rollout_samples"] == sum(ep.num_samples for ep in both)
 
 

@@ -10,6 +10,7 @@ the refusals, and roll both out closed loop.
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -722,3 +723,26 @@ def test_int8_export_without_its_demonstrations_is_one_line_and_writes_nothing(t
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "int8 calibration needs the demonstrations" in err[0]
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_int8_export_refuses_a_recorded_demonstration_path_that_now_names_another_file(
+        trained: dict, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """config.json records ``--data`` as the training typed it, so from another folder (or after the
+    file was replaced) that path can name another file: the export checks its fingerprint and refuses
+    in one line instead of calibrating on other data."""
+    from pih.cli import main
+
+    run = tmp_path / "run"
+    shutil.copytree(trained["runs"]["resnet+ft-feat"], run)
+    config = json.loads((run / "config.json").read_text())
+    other = tmp_path / "other.hdf5"
+    shutil.copyfile(trained["demos"], other)
+    with open(other, "ab") as f:
+        f.write(b"\0")  # another file (another fingerprint) under the recorded path
+    config["dataset"]["path"] = str(other)
+    (run / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "int8.onnx"
+    code = main(["export", "--checkpoint", str(run), "--out", str(out), "--precision", "int8", "--closed-loop", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "is not the demonstration file" in err[0] and "--calibration-data" in err[0]
+    assert not out.exists()

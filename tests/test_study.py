@@ -70,6 +70,34 @@ def test_keys_are_stable_and_change_only_downstream_of_a_setting() -> None:
     assert demos == set(keys) - {"eval/expert/random"}
 
 
+_KEYS_SCRIPT = """
+import dataclasses, json, sys
+from pathlib import Path
+from pih.study import tasks
+from pih.study.presets import resolve
+s = dataclasses.replace(resolve("thorough", remedies=("dart", "dagger", "clip", "shift"), conditions="real"),
+                        imagenet_sha256="ab" * 32)
+print(json.dumps(tasks.build_graph(s, weights_files={"imagenet": Path(sys.argv[1])}).keys()))
+"""
+
+
+def test_keys_are_the_same_in_a_fresh_process_and_for_a_weights_file_anywhere(tmp_path: Path) -> None:
+    """Two processes with other string hash seeds, each naming the ImageNet file in another folder,
+    give every task the same key (catches a set or a path in a key's blob: a warm rerun that redoes)."""
+    import subprocess
+    import sys
+
+    keys = []
+    for hash_seed, folder in (("1", tmp_path / "a"), ("2", tmp_path / "b")):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+        done = subprocess.run([sys.executable, "-c", _KEYS_SCRIPT, str(folder / "w.pth")], env=env,
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        keys.append(json.loads(done.stdout))
+    assert len(keys[0]) > 100 and "weights-imagenet" in keys[0]
+    assert keys[0] == keys[1]
+
+
 def test_key_covers_kind_params_and_dep_keys() -> None:
     t = tasks.Task("x", "eval", {"a": 1}, ("y",))
     k = tasks.task_key(t, {"y": "k1"})

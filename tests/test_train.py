@@ -301,6 +301,32 @@ def test_resume_with_the_same_weights_file_by_another_path_is_accepted(demos: Pa
     assert train(_cfg(demos, run, "resnet+ft", epochs=1, encoder_weights=same_file, resume=True), progress=False) == run
 
 
+def test_the_same_run_in_another_folder_writes_the_same_weight_file(demos: Path, eef: Path, tmp_path: Path) -> None:
+    """A K = 2 run whose EEf and weights file are copies in its own folder (a study's layout) writes
+    the bytes it writes in another folder: model_metadata keeps no path (catches one kept)."""
+    from safetensors.torch import save_file
+
+    from pih.policies.pretrain import encoder_state, make_model
+
+    torch.manual_seed(0)
+    save_file(encoder_state(make_model()), str(tmp_path / "w.safetensors"))
+    files = []
+    for folder in (tmp_path / "a", tmp_path / "b"):
+        shutil.copytree(eef, folder / "eef")
+        shutil.copyfile(tmp_path / "w.safetensors", folder / "w.safetensors")
+        run = train(_cfg(demos, folder / "run", "resnet+ft", epochs=1, horizon=2, eef=folder / "eef",
+                         encoder_weights=str(folder / "w.safetensors")), progress=False)
+        files.append((run / "model.safetensors").read_bytes())
+    assert files[0] == files[1]
+    from safetensors import safe_open
+
+    with safe_open(str(run / "model.safetensors"), framework="pt") as f:
+        recorded = json.loads(f.metadata()["pih"])["train_config"]
+    header = json.loads((run / "config.json").read_text())
+    assert recorded["eef"] == header["eef"]["model_sha256"]  # what the inputs held, not where they lay
+    assert recorded["encoder_weights"] == header["encoder"]["weights_id"] and recorded["encoder_weights"].startswith("file-")
+
+
 def test_existing_output_is_refused_unless_forced(demos: Path, tmp_path: Path) -> None:
     run = train(_cfg(demos, tmp_path / "run", "eef", epochs=1), progress=False)
     with pytest.raises(PihError, match="already exists.*--resume.*--force"):

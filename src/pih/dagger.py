@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -304,8 +305,10 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
                 new = rollouts(previous, r, cfg, workers, bar.update)
             added += [ep for _, ep in new]
             data = out / f"data_{r}.hdf5"
-            info = {**cfg.to_dict(), "round": r, "policy": str(previous),
-                    "rollouts": len(added), "demos": str(demos_path)}
+            # paths relative to --out: the aggregate's bytes (its fingerprint, its feature cache key)
+            # are the same in any folder with the same layout
+            info = {**cfg.to_dict(), "round": r, "policy": os.path.relpath(previous, out),
+                    "rollouts": len(added), "demos": os.path.relpath(demos_path, out)}
             write_aggregate(data, demos_path, added, info)
             outcomes = _counts([ep.outcome for _, ep in new])
             seconds = time.perf_counter() - start

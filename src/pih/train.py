@@ -61,7 +61,7 @@ from pih.policies.chunking import CHUNK_EXECUTIONS, DEFAULT_DECAY, ChunkSpec
 from pih.policies.conditioning import INPUT_CONDITIONING
 from pih.policies.controllers import ControllerNet, ControllerSpec, PolicyModule, build_net, get_controller
 from pih.policies.encoder_store import store_encoder
-from pih.policies.encoders import EncoderWeights, ImageEncoder, file_sha256, resolve_encoder_weights
+from pih.policies.encoders import WEIGHT_CHOICES, EncoderWeights, ImageEncoder, file_sha256, resolve_encoder_weights
 from pih.policies.losses import LOSS_UNIT, RolloutModel, freeze, per_sample_loss, predicted_window, windows
 from pih.policies.policy import CONFIG_FILE, MODEL_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, Policy
 from pih.provenance import provenance
@@ -792,17 +792,33 @@ def _test_losses(run: _Run, module: PolicyModule) -> dict[str, float]:
     return {"test_loss": test_loss, "test_loss_1step": test_1step}
 
 
-def model_metadata(spec: ControllerSpec, cfg: TrainConfig, fingerprint: str) -> dict[str, str]:
+def model_metadata(spec: ControllerSpec, cfg: TrainConfig, fingerprint: str,
+                   content: Mapping[str, str | None] | None = None) -> dict[str, str]:
     """The metadata of ``model.safetensors``: one key, ``pih``, holding sorted JSON of the format,
     the controller, the settings that decide the weights (the resolved train config, seed
     included, without paths and resume/force), the dataset fingerprint and the provenance of the
     process that wrote them, so a weights file copied out of its run folder still says what
     produced it. One key because safetensors writes a metadata map in hash order; so two
-    identical runs write identical bytes, wherever their folders are."""
+    identical runs write identical bytes, wherever their folders are. ``content``: what the
+    path-valued settings hold (``encoder_weights``: the weights id, ``eef``: the EEf's SHA-256),
+    recorded instead of the paths (a weights file named by its path, the EEf's run folder)."""
     settings = {k: v for k, v in _resolved_config(cfg, spec).items() if k not in _NOT_COMPARED_ON_RESUME}
+    content = content or {}
+    if settings.get("eef") is not None:
+        settings["eef"] = content.get("eef")
+    if settings.get("encoder_weights") not in (None, *WEIGHT_CHOICES):
+        settings["encoder_weights"] = content.get("encoder_weights")
     info = {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION, "controller": spec.name,
             "train_config": settings, "dataset_fingerprint": fingerprint, "provenance": provenance()}
     return {"pih": json.dumps(info, sort_keys=True)}
+
+
+def _content_ids(out: Path) -> dict[str, str | None]:
+    """What the run's path-valued inputs hold, from its config.json: the encoder's weights id and
+    the EEf's SHA-256 (None where the run has neither)."""
+    header = read_json(out / CONFIG_FILE, what="run config")
+    return {"encoder_weights": (header.get("encoder") or {}).get("weights_id"),
+            "eef": (header.get("eef") or {}).get("model_sha256")}
 
 
 def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None,
@@ -816,7 +832,7 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
         frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)
         save_file({k: v.contiguous() for k, v in module.state_dict().items()
                    if not (frozen and k.startswith("encoder."))}, str(tmp),
-                  metadata=model_metadata(run.spec, cfg, fingerprint))
+                  metadata=model_metadata(run.spec, cfg, fingerprint, _content_ids(out)))
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
         "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped_early": loop.epoch < cfg.epochs,

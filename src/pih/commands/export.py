@@ -39,12 +39,20 @@ def _calibration_data(args: argparse.Namespace) -> Path:
     from pih.evaluate import read_checkpoint_config
 
     if args.calibration_data is not None:
-        path = args.calibration_data
+        path, recorded = args.calibration_data, None
     else:
-        path = Path(str((read_checkpoint_config(args.checkpoint).get("dataset") or {}).get("path", "")))
+        dataset = read_checkpoint_config(args.checkpoint).get("dataset") or {}
+        path, recorded = Path(str(dataset.get("path", ""))), dataset.get("fingerprint")
     if not path.is_file():
         raise PihError(f"int8 calibration needs the demonstrations the checkpoint was trained on ({path} is not a "
                        "file); pass --calibration-data DEMOS.hdf5")
+    if recorded is not None:  # the recorded path, as the training typed it, may name another file from here
+        from pih.data.features import dataset_fingerprint
+
+        if dataset_fingerprint(path) != recorded:
+            raise PihError(f"{path} is not the demonstration file {args.checkpoint} was trained on (another "
+                           "fingerprint; the checkpoint records the path as it was given); pass --calibration-data "
+                           "DEMOS.hdf5")
     return path
 
 
