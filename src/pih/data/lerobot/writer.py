@@ -50,7 +50,7 @@ from pih.data.lerobot.video import VideoWriter, video_info
 from pih.data.schema import SPLITS, Episode
 from pih.envs.peg_in_hole import EnvConfig
 from pih.errors import PihError
-from pih.io import remove_stale
+from pih.io import check_folder, remove_stale
 
 ROBOT_TYPE = "pih_mujoco"
 """info.json ``robot_type``: the simulated arm of :mod:`pih.sim`."""
@@ -358,7 +358,9 @@ def _card(info: dict[str, Any]) -> str:
 
 
 def _parent(out: Path) -> Path:
+    """``out``'s folder, made if missing; a one-line :class:`PihError` when a file is in the way."""
     parent = out.parent
+    check_folder(parent, f"--out {out}:")
     parent.mkdir(parents=True, exist_ok=True)
     return parent
 
