@@ -9,7 +9,7 @@ from typing import Sequence
 
 from pih.envs.outcomes import OUTCOMES
 from pih.study.questions import Answer
-from pih.study.report import Pooled, Row, _figure, _full_cell, _save, _seeds_cell, answers_table
+from pih.study.report import Pooled, Row, answers_table, full_cell, new_figure, save_figure, seeds_cell
 
 REMEDY_TAG = "@remedy-"
 
@@ -37,7 +37,7 @@ def _cells(row: Row) -> list[str]:
     force = "" if p.peak_force_mean is None else f"{p.peak_force_mean:.1f} / {p.peak_force_max:.1f}"
     steps = "" if p.steps_to_insert is None else f"{p.steps_to_insert:.1f}"
     remedy = remedy_name(row) if is_remedy_row(row) else "paper's recipe"
-    return [row.network_id, row.controller, remedy, str(p.n), _full_cell(p), _seeds_cell(p), outcomes,
+    return [row.network_id, row.controller, remedy, str(p.n), full_cell(p), seeds_cell(p), outcomes,
             f"{p.counts.get('force_abort', 0)} ({p.percent('force_abort'):.0f} %)", force, steps]
 
 
@@ -71,7 +71,7 @@ def figure_remedies(rows: Sequence[Row], path: Path) -> Path:
     table = remedy_rows(rows)
     bases = sorted({r.network_id.split("@", 1)[0] for r in table})
     names = ["paper's recipe"] + sorted({remedy_name(r) for r in table if is_remedy_row(r)})
-    fig = _figure(max(8, 1.2 * len(names) * len(bases) / 2), 4.4)
+    fig = new_figure(max(8, 1.2 * len(names) * len(bases) / 2), 4.4)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / len(names)
     colours = [f"C{i}" for i in range(len(names))]
@@ -96,4 +96,4 @@ def figure_remedies(rows: Sequence[Row], path: Path) -> Path:
     ax.set(ylim=(0, 115), ylabel="full insertion %, hole random", title="remedies for compounding error (K = 1)")
     ax.set_yticks(range(0, 101, 20))
     ax.legend(fontsize=7, ncol=min(4, len(names) + 1), loc="upper center")
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -341,12 +341,13 @@ def table_csv(rows: Sequence[Row]) -> str:
     return buffer.getvalue()
 
 
-def _full_cell(p: Pooled) -> str:
+def full_cell(p: Pooled) -> str:
+    """The table's full-insertion cell: ``**rate**`` % with its Wilson 95 % interval."""
     lo, hi = p.full_ci()
     return f"**{p.percent('full'):.0f}** [{lo:.0f}, {hi:.0f}]"
 
 
-def _seeds_cell(p: Pooled) -> str:
+def seeds_cell(p: Pooled) -> str:
     """Each seed's full %, then mean ± sample std across seeds (blank for one seed)."""
     if len(p.per_seed_full) < 2:
         return ""
@@ -371,11 +372,11 @@ def _md_row(row: Row) -> str:
     p = row.ours
     paper = (f"{row.paper.full} / {row.paper.partial} / {row.paper.touch}" if row.paper else row.note or "")
     gi = "" if row.goal_independent is None else ("**yes**" if row.goal_independent else "no")
-    rnd = _full_cell(row.random) if row.random else ("= protocol" if row.goal_independent else "")
+    rnd = full_cell(row.random) if row.random else ("= protocol" if row.goal_independent else "")
     grades = f"{p.paper_percent('partial'):.0f} / {p.paper_percent('touch') + p.paper_percent('no_contact'):.0f}"
     ours = " / ".join(f"{p.percent(o):.0f}" for o in OUTCOMES if o != "full")
     loss = f"{sum(row.test_loss_1step) / len(row.test_loss_1step):.3g}" if row.test_loss_1step else ""
-    cells = [row.network_id, row.description, gi, row.protocol, str(p.n), _full_cell(p), _seeds_cell(p), grades,
+    cells = [row.network_id, row.description, gi, row.protocol, str(p.n), full_cell(p), seeds_cell(p), grades,
              f"{p.stop_percent():.0f}", paper, ours, _modes_cell(p), rnd, loss]
     return "| " + " | ".join(cells) + " |"
 
@@ -423,7 +424,7 @@ def table_markdown(rows: Sequence[Row], comps: Sequence[Comparison], title: str,
                   "| Question | Group | Networks | n | Ours | Paper (mean of rows) |", "|---|---|---|---|---|---|"]
         for c in comps:
             paper = "" if c.paper_full is None else f"{c.paper_full:.0f}"
-            lines.append(f"| {c.question} | {c.group} | {', '.join(c.ids)} | {c.ours.n} | {_full_cell(c.ours)} | {paper} |")
+            lines.append(f"| {c.question} | {c.group} | {', '.join(c.ids)} | {c.ours.n} | {full_cell(c.ours)} | {paper} |")
     lines += ["", *[f"- {n}" for n in notes], ""]
     return "\n".join(lines)
 
@@ -451,7 +452,9 @@ def default_notes(episodes: int, seeds: int) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------- figures
-def _figure(width: float, height: float):
+def new_figure(width: float, height: float) -> Any:
+    """A matplotlib Figure of ``width`` x ``height`` inches at 110 dpi on the Agg canvas (no pyplot
+    state: safe in worker processes); the study's figures, the remedies' and the sweep's share it."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -460,7 +463,8 @@ def _figure(width: float, height: float):
     return fig
 
 
-def _save(fig: Any, path: Path, tight: bool = True) -> Path:
+def save_figure(fig: Any, path: Path, tight: bool = True) -> Path:
+    """Write ``fig`` to ``path`` as PNG atomically (tight layout first unless ``tight`` is off); returns ``path``."""
     if tight:
         fig.tight_layout()
     with atomic_path(path) as tmp:
@@ -474,7 +478,7 @@ def figure_success(rows: Sequence[Row], path: Path) -> Path:
     import numpy as np
 
     table = {r.network_id: r for r in rows if r.paper is not None}
-    fig = _figure(12, 4.2)
+    fig = new_figure(12, 4.2)
     x = np.arange(len(CONTROLLER_ORDER))
     for panel, (title, pick) in enumerate((("paper's protocol (ee-based: hole fixed)", lambda r: r.ours),
                                            ("hole randomised over the workspace", lambda r: r.random or r.ours))):
@@ -497,7 +501,7 @@ def figure_success(rows: Sequence[Row], path: Path) -> Path:
         ax.set(ylim=(0, 122), ylabel="full insertion %", title=title)
         ax.set_yticks(range(0, 101, 20))
         ax.legend(fontsize=8, loc="upper center", ncol=4)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_trajectories(records: Mapping[int, Mapping[str, Any]], path: Path) -> Path:
@@ -505,7 +509,7 @@ def figure_trajectories(records: Mapping[int, Mapping[str, Any]], path: Path) ->
     (left) top view of the tip relative to the hole centre, mm; (right) tip height over the rim."""
     import numpy as np
 
-    fig = _figure(10, 4.2)
+    fig = new_figure(10, 4.2)
     top, side = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     for k, record in sorted(records.items()):
         episode = record["episodes"][0]
@@ -523,7 +527,7 @@ def figure_trajectories(records: Mapping[int, Mapping[str, Any]], path: Path) ->
     side.axhline(0.0, color="grey", linestyle=":", label="rim")
     side.set(xlabel="step (0.05 s)", ylabel="tip height over the rim (mm)", title="ResNet, height")
     side.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _hole_circle() -> Any:
@@ -548,7 +552,7 @@ def figure_loss_curves(runs: Mapping[str, tuple[str, int, Path]], path: Path) ->
 
     ``runs``: label -> (controller, horizon, run folder); EEf is drawn dashed in the K = 1 panel.
     """
-    fig = _figure(13, 4)
+    fig = new_figure(13, 4)
     axes = {k: fig.add_subplot(1, len(HORIZONS), i + 1) for i, k in enumerate(HORIZONS)}
     for label, (controller, horizon, run_dir) in runs.items():
         metrics = read_metrics(run_dir)
@@ -560,7 +564,7 @@ def figure_loss_curves(runs: Mapping[str, tuple[str, int, Path]], path: Path) ->
         ax.set(yscale="log", xlabel="epoch", ylabel="valid loss (mm^2)", title=f"K = {k}")
         if ax.lines:
             ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------- failure figures
@@ -584,7 +588,7 @@ def figure_failure_traces(evals: Evals, path: Path, per_panel: int = 12) -> Path
     step for the failed episodes of every F/T-fed row under its protocol (up to ``per_panel``
     each, thin red), the expert's traced episodes beside them (black)."""
     expert = _traced(evals, "expert", "random", failed=False)[:per_panel]
-    fig = _figure(16, 9)
+    fig = new_figure(16, 9)
     grid = fig.add_gridspec(2 * len(HORIZONS), len(FT_FED), hspace=0.5)
     for j, sub in enumerate(FT_FED):
         for i, k in enumerate(HORIZONS):
@@ -607,7 +611,7 @@ def figure_failure_traces(evals: Evals, path: Path, per_panel: int = 12) -> Path
                 ax.tick_params(labelsize=6)
     fig.suptitle("F/T-fed controllers' failures (red) beside the expert (black); dotted: half the clearance", fontsize=9)
     fig.subplots_adjust(left=0.05, right=0.98, top=0.93, bottom=0.04, wspace=0.3)
-    return _save(fig, path, tight=False)
+    return save_figure(fig, path, tight=False)
 
 
 def _closed_loop_ft(evals: Evals) -> np.ndarray:
@@ -634,7 +638,7 @@ def figure_ft_range(evals: Evals, data: Path | None, path: Path) -> Path:
     """Histograms of fx, fy, fz (N) that the F/T-fed controllers met in closed loop (traced
     episodes), beside the training split's, with the training range shaded."""
     seen, train = _closed_loop_ft(evals), _train_ft(data)
-    fig = _figure(12, 3.6)
+    fig = new_figure(12, 3.6)
     for axis, name in enumerate(("fx", "fy", "fz")):
         ax = fig.add_subplot(1, 3, axis + 1)
         values = [v for v in (seen[:, axis] if len(seen) else None, None if train is None else train[:, axis])
@@ -650,4 +654,4 @@ def figure_ft_range(evals: Evals, data: Path | None, path: Path) -> Path:
             ax.hist(seen[:, axis], bins=bins, density=True, histtype="step", color="tab:red", label="closed loop")
         ax.set(yscale="log", xlabel=f"{name} (N)", title=f"{name}: closed loop vs demonstrations")
         ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -36,7 +36,7 @@ from pih.io import atomic_path, write_json
 from pih.study.paper_table import HORIZONS
 from pih.study.presets import StudySettings, resolve
 from pih.study.questions import Answer, Question, Side, answers
-from pih.study.report import Pooled, _figure, _save
+from pih.study.report import Pooled, new_figure, save_figure
 
 SWEEP_NETWORKS: tuple[str, ...] = tuple(f"{k}.{i}" for k in HORIZONS for i in (1, 4, 7))
 """The goal-independent controllers of Table 2 (vision only, raw F/T, F/T features) at every K."""
@@ -243,7 +243,7 @@ def figure_conditions(results: Sequence[ConditionResult], path: Path) -> Path:
     import numpy as np
 
     names = [c.name for c in results]
-    fig = _figure(4.0 * len(HORIZONS), 3.8)
+    fig = new_figure(4.0 * len(HORIZONS), 3.8)
     xs = np.arange(len(names))
     for j, k in enumerate(HORIZONS):
         ax = fig.add_subplot(1, len(HORIZONS), j + 1)
@@ -260,4 +260,4 @@ def figure_conditions(results: Sequence[ConditionResult], path: Path) -> Path:
         ax.set(ylim=(0, 105), title=f"K = {k}", ylabel="full insertion %, hole random" if j == 0 else "")
         if j == 0:
             ax.legend(fontsize=7, loc="lower left")
-    return _save(fig, path)
+    return save_figure(fig, path)
