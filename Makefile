@@ -7,8 +7,9 @@ STAMP := $(VENV)/.installed
 # One pytest worker per core (at most 4), each test file whole on one worker so its module
 # fixtures are built once, the longest files first (tests/conftest.py's LONGEST_FIRST): 7 min 24 s
 # against 11 min 12 s serial on the 2-core AMX VM; on the 2-core AVX2 VM 14 min 2 s, 15 min 22 s
-# before the longest-first order, and 10 min 9 s for the 1025 tests of 2026-12-18 (.ci/run on a
-# fresh clone of f6d70ce, idle). `make test TEST_PARALLEL=` runs it serially.
+# before the longest-first order, 10 min 9 s for the 1025 tests of 2026-12-18 (.ci/run on a fresh
+# clone of f6d70ce, idle) and 9 min 10 s for 1103 at 209a0a2 the same day. `make test
+# TEST_PARALLEL=` runs it serially.
 TEST_PARALLEL ?= -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 .PHONY: venv test reproduce bench bench-quick clean
