@@ -167,6 +167,23 @@ def test_masks_partition_successful_demos(demo_file: Path) -> None:
     assert all(m == sorted(m, key=demo_index) for m in masks.values()), "the file's masks in episode order"
 
 
+def test_episodes_and_given_masks_in_any_order_write_the_same_file(tmp_path: Path) -> None:
+    """write_demos: ``episodes`` in any order, and given masks in any order, give the same content."""
+    outcomes = ["full", "touch", "full", "full", "full"]
+    attrs = root_attrs(7, len(outcomes), "fixed", EnvConfig(), {"k": 1})
+    masks = {"train": ["demo_0", "demo_3"], "valid": ["demo_2"], "test": ["demo_4"]}
+    order = list(enumerate(outcomes))
+    for name, items, given in (("a", order, masks), ("b", order[::-1], {k: v[::-1] for k, v in masks.items()})):
+        write_demos(tmp_path / f"{name}.hdf5", ((i, synthetic_episode(i, o, steps=2)) for i, o in items), attrs, given)
+    for given in (None, masks):  # the file's own split, and the given masks
+        write_demos(tmp_path / "c.hdf5", ((i, synthetic_episode(i, o, steps=2)) for i, o in order), attrs, given)
+        write_demos(tmp_path / "d.hdf5", ((i, synthetic_episode(i, o, steps=2)) for i, o in order[::-1]), attrs, given)
+        assert content_hash(tmp_path / "c.hdf5") == content_hash(tmp_path / "d.hdf5")
+    assert content_hash(tmp_path / "a.hdf5") == content_hash(tmp_path / "b.hdf5") == content_hash(tmp_path / "d.hdf5")
+    with open_demos(tmp_path / "b.hdf5") as demos:
+        assert {s: demos.split(s) for s in SPLITS} == masks
+
+
 def test_load_split_concatenates(demo_file: Path) -> None:
     split = load_split(demo_file, "train")
     assert set(split.arrays) == {"ee", "ft", "actions"}, "no images unless asked"

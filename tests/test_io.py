@@ -96,3 +96,16 @@ def test_a_write_below_a_file_or_onto_a_folder_is_one_line_and_writes_nothing(tm
             tmp.write_text("x")
     assert blocker.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["folder", "notes.txt"]
     assert not any((tmp_path / "folder").iterdir())
+
+
+def test_a_lock_held_elsewhere_is_refused_at_once_when_not_blocking(tmp_path: Path) -> None:
+    """``locked(blocking=False)`` yields False while another holder has the lock, True once it is free."""
+    from pih.io import locked
+
+    lock = tmp_path / "sub" / "entry.lock"
+    with locked(lock) as first:
+        assert first is True and lock.is_file()
+        with locked(lock, blocking=False) as second:
+            assert second is False
+    with locked(lock, blocking=False) as again:
+        assert again is True

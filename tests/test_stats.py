@@ -135,6 +135,24 @@ def test_wilson_interval_and_seed_spread() -> None:
     assert stats.seed_mean_std([]) == (None, None)
 
 
+def test_wilson_interval_of_nothing_is_everything_and_impossible_counts_raise() -> None:
+    """``n = 0`` gives ``(0, 1)``; successes outside [0, n] are a ValueError; every interval holds p."""
+    assert stats.wilson_interval(0, 0) == (0.0, 1.0)
+    for successes, n in ((-1, 10), (11, 10)):
+        with pytest.raises(ValueError, match="successes must be in"):
+            stats.wilson_interval(successes, n)
+    for successes in range(1, 10):
+        lo, hi = stats.wilson_interval(successes, 10)
+        assert 0.0 <= lo <= successes / 10 <= hi <= 1.0
+
+
+def test_wilson_interval_of_none_or_all_successes_reaches_0_or_1() -> None:
+    """The score interval of 0 or n successes ends exactly at 0 or 1, so it holds the observed rate
+    (floating point once left (10, 10) at 0.9999999999999999 and (0, 3) at 5.6e-17)."""
+    for n in range(1, 30):
+        assert stats.wilson_interval(0, n)[0] == 0.0 and stats.wilson_interval(n, n)[1] == 1.0
+
+
 # ------------------------------------------------------------------ the paper's questions
 def _table(rates: dict[str, float], seeds: int = 3, n: int = 50):
     """Outcomes of constructed networks, paired: the same initial condition is easy or hard for all."""

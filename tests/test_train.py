@@ -385,6 +385,24 @@ def test_eef_must_be_an_ee_only_controller(demos: Path, tmp_path: Path) -> None:
         train(_cfg(demos, tmp_path / "run", horizon=2, eef=other), progress=False)
 
 
+def test_fast_actions_equal_select_actions_and_repeat_bit_for_bit() -> None:
+    """The frozen-encoder path evaluation acts through: select_actions' (B, 3) float32 to ~1e-6, deterministic."""
+    from pih.policies.policy import build_module
+    from pih.policies.registry import get_controller
+
+    torch.manual_seed(0)
+    spec = get_controller("resnet+ee+ft-feat")
+    policy = Policy(build_module(spec, 64), spec, {"env_config": {}}, Path("constructed"))
+    rng = np.random.default_rng(0)
+    obs = {"image": rng.integers(0, 256, (5, 60, 60, 3), dtype=np.uint8),
+           "ft": rng.normal(size=(5, 6)).astype(np.float32), "ee": rng.normal(size=(5, 3)).astype(np.float32)}
+    want, act = policy.select_actions(obs), policy.fast_actions()
+    got = act(obs)
+    assert got.shape == want.shape == (5, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * float(np.abs(want).max()))
+    np.testing.assert_array_equal(act(obs), got)
+
+
 def test_policy_load_errors(tmp_path: Path) -> None:
     with pytest.raises(PihError, match="does not exist"):
         Policy.load(tmp_path / "missing")
