@@ -33,7 +33,6 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
-import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -45,7 +44,7 @@ import numpy as np
 from pih.data.schema import Episode
 from pih.errors import PihError
 from pih.force_expert import ForceAwareConfig, ForceAwareExpert
-from pih.io import atomic_path, read_json, write_json
+from pih.io import atomic_path, read_json, remove_stale_in, write_json
 
 DAGGER_FILE = "dagger.json"
 _DAGGER_STREAM = 3
@@ -280,11 +279,7 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
     check_folder(out, "--out")
     _check_continuable(out, cfg)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".tmp-*"):  # a killed aggregate write's temporary file holds nothing
-        if stale.is_dir():
-            shutil.rmtree(stale)
-        else:
-            stale.unlink(missing_ok=True)
+    remove_stale_in(out)  # a killed aggregate write's temporary file holds nothing
     record: dict[str, Any] = {"format": "pih-dagger", "format_version": 1, "settings": cfg.to_dict(),
                               "demos": str(demos_path), "rounds": []}
     data, added, previous = demos_path, [], out

@@ -106,16 +106,27 @@ def _umask() -> int:
 def remove_stale(target: str | Path) -> int:
     """Delete temporary files (or folders, a dataset's) left by killed writes of ``target``;
     returns how many."""
+    target = Path(target)
+    return _remove(list(target.parent.glob(f".tmp-{target.name}.*")) if target.parent.is_dir() else [])
+
+
+def remove_stale_in(folder: str | Path) -> int:
+    """Delete every ``.tmp-*`` file or folder that killed writes left in ``folder`` (call it only
+    where nothing else is writing there: a run's or a study's own folder); returns how many."""
+    folder = Path(folder)
+    return _remove(list(folder.glob(".tmp-*")) if folder.is_dir() else [])
+
+
+def _remove(paths: list[Path]) -> int:
     import shutil
 
-    target = Path(target)
-    stale = list(target.parent.glob(f".tmp-{target.name}.*")) if target.parent.is_dir() else []
-    for path in stale:
+    for path in paths:
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path, ignore_errors=True)
         else:
-            path.unlink(missing_ok=True)
-    return len(stale)
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
+    return len(paths)
 
 
 @contextlib.contextmanager

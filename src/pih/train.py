@@ -422,15 +422,13 @@ def _prepare_out_dir(cfg: TrainConfig) -> bool:
     """Check ``cfg.out`` against resume/force and clean a killed write's leftovers; True when it
     holds a run that ``--force`` replaces (deleted by the caller once every input has loaded, so a
     refused new run never costs the old one)."""
-    from pih.io import check_folder
+    from pih.io import check_folder, remove_stale_in
 
     out = cfg.out
     check_folder(out, "--out")
     if cfg.encoder_store is not None:
         check_folder(cfg.encoder_store, "--encoder-store")
-    if out.is_dir():  # a kill during a write leaves only temporary files: they hold nothing
-        for stale in out.glob(".tmp-*"):
-            stale.unlink(missing_ok=True)
+    remove_stale_in(out)  # a kill during a write leaves only temporary files: they hold nothing
     occupied = out.is_dir() and any(out.iterdir())
     if not occupied:
         return False
@@ -813,16 +811,15 @@ def model_metadata(spec: ControllerSpec, cfg: TrainConfig, fingerprint: str,
     return {"pih": json.dumps(info, sort_keys=True)}
 
 
-def _content_ids(out: Path) -> dict[str, str | None]:
-    """What the run's path-valued inputs hold, from its config.json: the encoder's weights id and
-    the EEf's SHA-256 (None where the run has neither)."""
-    header = read_json(out / CONFIG_FILE, what="run config")
+def _content_ids(header: Mapping[str, Any]) -> dict[str, str | None]:
+    """What the run's path-valued inputs hold, from its config.json ``header``: the encoder's
+    weights id and the EEf's SHA-256 (None where the run has neither)."""
     return {"encoder_weights": (header.get("encoder") or {}).get("weights_id"),
             "eef": (header.get("eef") or {}).get("model_sha256")}
 
 
 def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None,
-            fingerprint: str) -> dict:
+            fingerprint: str, content: Mapping[str, str | None]) -> dict:
     """Write model.safetensors, the plot and summary.json (last); returns the summary."""
     from safetensors.torch import save_file
 
@@ -832,7 +829,7 @@ def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: 
         frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)
         save_file({k: v.contiguous() for k, v in module.state_dict().items()
                    if not (frozen and k.startswith("encoder."))}, str(tmp),
-                  metadata=model_metadata(run.spec, cfg, fingerprint, _content_ids(out)))
+                  metadata=model_metadata(run.spec, cfg, fingerprint, content))
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
         "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped_early": loop.epoch < cfg.epochs,
@@ -909,5 +906,5 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
         raise PihError(f"training diverged: no epoch of {cfg.out} had a finite validation loss (last valid loss "
                        f"{last.get('valid_loss', float('nan')):.3g} mm^2 at learning rate {cfg.lr:g}); "
                        "rerun with a lower --lr and --force")
-    _finish(run, loop, best, encoder, fingerprint)
+    _finish(run, loop, best, encoder, fingerprint, _content_ids(header))
     return cfg.out

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from pih.errors import PihError
-from pih.io import atomic_path, write_json
+from pih.io import atomic_path, remove_stale_in, write_json
 from pih.study.paper_table import HORIZONS
 from pih.study.presets import StudySettings, resolve
 from pih.study.questions import Answer, Question, Side, answers
@@ -140,8 +140,7 @@ def run_sweep(preset: str, conditions: Sequence[str], root: Path, seeds: int | N
     start = time.perf_counter()
     root = Path(root).resolve()
     for folder in (root, root / "figures"):  # a killed write of the sweep's own files leaves only these
-        for stale in folder.glob(".tmp-*"):
-            stale.unlink(missing_ok=True)
+        remove_stale_in(folder)
     results = []
     for name in conditions:
         s = condition_settings(preset, name, seeds, episodes, epochs)

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from pih.errors import PihError
-from pih.io import atomic_path, locked, read_json, write_json
+from pih.io import atomic_path, locked, read_json, remove_stale_in, write_json
 from pih.policies.encoder_store import ENCODER_DIR
 from pih.provenance import git_commit
 from pih.study.paper_table import CONTROLLER_ORDER, HORIZONS, network_id, paper_row
@@ -764,10 +764,7 @@ def clean_stale(root: Path) -> None:
     study's output folders (call it only while holding the study lock: nothing else writes)."""
     runs = sorted((root / "runs").glob("*/")) if (root / "runs").is_dir() else []
     for folder in (root / "data", root / "evals", root / STORE, root / "figures", root, *runs):
-        if folder.is_dir():
-            for tmp in folder.glob(".tmp-*"):
-                with contextlib.suppress(OSError):
-                    tmp.unlink() if tmp.is_file() else shutil.rmtree(tmp)
+        remove_stale_in(folder)
 
 
 def read_study_dir(root: Path) -> str:
