@@ -1,6 +1,7 @@
 """``pih reproduce --preset paper``: wall time and peak memory of the whole study.
 
-Not in the default set; run it by name: ``python bench/run.py reproduce``. The study runs as a
+``make bench`` runs it last (``python bench/run.py``; ``--quick`` leaves it out), or alone by
+name: ``python bench/run.py reproduce``. The study runs as a
 subprocess (``python -m pih.cli reproduce --preset PRESET --out TMP --no-progress``) into a fresh
 temporary folder. By default the cache is fresh too (cold: the ``sim`` encoder is pre-trained, the
 features computed), as on a new machine; ``PIH_BENCH_WARM=1`` keeps the user's cache.

@@ -217,6 +217,7 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "encoder-store-is-a-file-train": (lambda i: _train("{i.demos}", "--encoder-store",
                                                        _file(i, "not-a-folder", "x"))(i),
                                       "not-a-folder is a file, not a folder", None),
+    "negative-seed-train": (_train("{i.demos}", "--seed", "-1", controller="eef"), "seed must be >= 0, got -1", None),
     "infinite-lr-train": (_train("{i.demos}", "--lr", "inf", controller="eef"),
                           "learning rate must be a finite number > 0", None),
     "out-is-a-file-dagger": (lambda i: _dagger("--out", _file(i, "not-a-folder", "x"))(i),

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from pih.dagger import DAGGER_FILE, DaggerConfig, read_rollouts, rollout_seed, rollouts, run_dagger
 from pih.data.demos import open_demos
@@ -182,15 +183,9 @@ def _train(cfg: TrainConfig, progress: bool) -> Path:
     return train(cfg, progress=False)
 
 
-def test_a_round_killed_while_retraining_is_redone_with_the_same_rollouts(dagger_run: DaggerConfig,
-                                                                          real_demos: Path, tmp_path: Path,
-                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    """A kill in round 1's training, after its epochs and before summary.json (the run folder
-    holds a config and a checkpoint), leaves data_1.hdf5 whole and dagger.json at round 0; the rerun
-    trains that round again and finishes it, on the same rollouts."""
+def _killed_in_round_1s_training(cfg: DaggerConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Run ``cfg`` and kill it in round 1's training after its epochs, before summary.json."""
     import pih.train as train_mod
-
-    cfg = _one_short_round(dagger_run, tmp_path / "d")
 
     def killed(*args: object, **kwargs: object) -> None:
         raise KeyboardInterrupt
@@ -199,16 +194,57 @@ def test_a_round_killed_while_retraining_is_redone_with_the_same_rollouts(dagger
         m.setattr(train_mod, "_finish", killed)
         with pytest.raises(KeyboardInterrupt):
             run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+
+
+def test_a_round_killed_while_retraining_continues_on_its_rollouts_and_checkpoint(
+        dagger_run: DaggerConfig, real_demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kill in round 1's training (the run folder holds a config and a checkpoint) leaves
+    data_1.hdf5 whole and dagger.json at round 0; the rerun keeps that aggregate byte for byte
+    without rolling out again, resumes the training instead of restarting it, and ends with the
+    weights of a run that was never killed."""
+    import pih.dagger as dagger_mod
+    from safetensors.torch import load_file
+
+    cfg = _one_short_round(dagger_run, tmp_path / "d")
+    _killed_in_round_1s_training(cfg, monkeypatch)
     assert (cfg.out / "round_1" / "config.json").is_file() and not (cfg.out / "round_1" / "summary.json").exists()
     assert [r["round"] for r in json.loads((cfg.out / DAGGER_FILE).read_text())["rounds"]] == [0]
-    first = read_rollouts(cfg.out / "data_1.hdf5", real_demos)
-    record = run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+    aggregate = (cfg.out / "data_1.hdf5").read_bytes()
+    calls: list[TrainConfig] = []
+
+    def resumed(c: TrainConfig, progress: bool) -> Path:
+        calls.append(c)
+        return _train(c, progress)
+
+    def no_rollouts(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the interrupted round was rolled out again")
+
+    with monkeypatch.context() as m:
+        m.setattr(dagger_mod, "rollouts", no_rollouts)
+        record = run_dagger(cfg, workers=1, progress=False, train_fn=resumed)
+    assert [(c.resume, c.force) for c in calls] == [(True, False)]
     assert [r["round"] for r in record["rounds"]] == [0, 1] and (cfg.out / "round_1" / "summary.json").is_file()
-    again = read_rollouts(cfg.out / "data_1.hdf5", real_demos)
-    assert len(first) == len(again) == 1
-    for key in ("ee", "actions", "executed_actions"):
-        np.testing.assert_array_equal(getattr(again[0], key), getattr(first[0], key))
+    assert (cfg.out / "data_1.hdf5").read_bytes() == aggregate
+    assert len(read_rollouts(cfg.out / "data_1.hdf5", real_demos)) == 1
     assert not list(cfg.out.glob(".tmp-*")) and not list((cfg.out / "round_1").glob(".tmp-*"))
+    whole = _one_short_round(dagger_run, tmp_path / "whole")
+    run_dagger(whole, workers=1, progress=False, train_fn=_train)
+    a, b = (load_file(str(c.out / "round_1" / "model.safetensors")) for c in (cfg, whole))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_killed_round_rerun_with_other_training_settings_is_refused_and_kept(
+        dagger_run: DaggerConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """pih dagger has no --force: a rerun whose training settings differ from the interrupted
+    round's is refused in one line naming them, and the round's files stay as they were."""
+    cfg = _one_short_round(dagger_run, tmp_path / "d")
+    _killed_in_round_1s_training(cfg, monkeypatch)
+    before = {p.relative_to(cfg.out): p.read_bytes() for p in cfg.out.rglob("*") if p.is_file()}
+    other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=5e-4))
+    with pytest.raises(PihError, match=r"cannot continue the DAgger run in .*: round_1 was trained with other "
+                                       r"training settings \(lr\); choose another --out"):
+        run_dagger(other, workers=1, progress=False, train_fn=_train)
+    assert {p.relative_to(cfg.out): p.read_bytes() for p in cfg.out.rglob("*") if p.is_file()} == before
 
 
 def test_a_rerun_with_other_rollout_settings_does_not_pass_off_the_old_round(dagger_run: DaggerConfig,

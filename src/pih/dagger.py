@@ -20,8 +20,9 @@ In the aggregate a rollout episode's ``actions`` are the expert's labels for the
 mixture visited, ``executed_actions`` what was executed, ``outcome`` what the mixture achieved;
 the rollouts are in the ``train`` mask whatever their outcome (the labels are the expert's), the
 ``valid`` and ``test`` masks stay the demonstrations' so the losses of every round compare. A
-finished round is kept when the command is run again with the same rollout settings (the
-interrupted one is redone; other settings are refused, :func:`_check_continuable`).
+finished round is kept when the command is run again with the same rollout settings, and an
+interrupted one continues: its aggregate, once written, is kept and its training resumes from the
+last finished epoch (``pih train --resume``); other settings are refused, :func:`_check_continuable`.
 
 Rollout episode ``i`` of round ``r`` resets the env and draws its mixture from a stream of
 ``(seed, r, i)`` only, so a round's data are the same for any number of workers.
@@ -270,7 +271,7 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
 
     from pih.data.demos import open_demos
     from pih.io import check_folder
-    from pih.train import SUMMARY_FILE, train
+    from pih.train import CONFIG_FILE, SUMMARY_FILE, ResumeRefused, train
 
     train_fn = train_fn or train
     out = cfg.out
@@ -288,7 +289,10 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
         done = (run_dir / SUMMARY_FILE).is_file()
         if r == 0 and cfg.round0 is not None and not done:
             raise PihError(f"DAgger's round 0 {run_dir} is not a finished training run")
-        if r > 0 and done and (out / f"data_{r}.hdf5").is_file():  # a finished round, kept as it is
+        # an aggregate on disk is whole (written atomically) and was rolled out with these settings
+        # (_check_continuable) from the kept round r - 1: a finished or interrupted round keeps it
+        kept = r > 0 and (out / f"data_{r}.hdf5").is_file()
+        if kept:
             data = out / f"data_{r}.hdf5"
             new = read_rollouts(data, demos_path)[len(added):]
             added += new
@@ -310,10 +314,16 @@ def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
         else:
             outcomes, seconds = {}, 0.0
         if not (r == 0 and cfg.round0 is not None):
-            tc = dataclasses.replace(cfg.train, data=data, out=run_dir, resume=done, force=not done)
+            # a training killed on data still on disk continues from its last finished epoch
+            resume = done or ((r == 0 or kept) and (run_dir / CONFIG_FILE).is_file())
+            tc = dataclasses.replace(cfg.train, data=data, out=run_dir, resume=resume, force=not resume)
             if r > 0 and not done:
                 _extend_features(tc, demos_path, progress)
-            train_fn(tc, progress=progress)
+            try:
+                train_fn(tc, progress=progress)
+            except ResumeRefused as exc:  # pih dagger has no --force: a kept round is never retrained
+                raise PihError(f"cannot continue the DAgger run in {out}: {run_dir.name} was trained with other "
+                               f"training settings ({', '.join(exc.changed)}); choose another --out") from exc
         previous = run_dir
         summary = read_json(run_dir / SUMMARY_FILE, what="run summary")
         record["rounds"].append({

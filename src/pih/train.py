@@ -152,6 +152,7 @@ class TrainConfig:
                 object.__setattr__(self, name, Path(getattr(self, name)))
         checks = [
             (self.horizon >= 1, "horizon must be >= 1"), (self.epochs >= 1, "epochs must be >= 1"),
+            (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
             (self.batch_size >= 1, "batch size must be >= 1"),
             (math.isfinite(self.lr) and self.lr > 0, "learning rate must be a finite number > 0"),
             (0 < self.lr_min_ratio <= 1, "lr_min_ratio must be in (0, 1]"),
@@ -551,6 +552,15 @@ def _comparable(header: dict) -> dict:
             "weights_id": (header.get("encoder") or {}).get("weights_id"), "eef": eef.get("model_sha256")}
 
 
+class ResumeRefused(PihError):
+    """``resume=True`` on a run started with other settings; ``changed`` names them (train config
+    keys, ``fingerprint``, ``weights_id``, ``eef``)."""
+
+    def __init__(self, message: str, changed: list[str]) -> None:
+        super().__init__(message)
+        self.changed = changed
+
+
 def _check_resumable(out: Path, header: dict) -> None:
     old = read_json(out / CONFIG_FILE, what="run config")
     try:
@@ -561,8 +571,8 @@ def _check_resumable(out: Path, header: dict) -> None:
         diff = sorted(k for k in {**before["train_config"], **now["train_config"]}
                       if before["train_config"].get(k) != now["train_config"].get(k))
         diff += [k for k in ("fingerprint", "weights_id", "eef") if before[k] != now[k]]
-        raise PihError(f"cannot resume {out}: it was started with other settings ({', '.join(diff)}); "
-                       "use --force to restart")
+        raise ResumeRefused(f"cannot resume {out}: it was started with other settings ({', '.join(diff)}); "
+                            "use --force to restart", diff)
 
 
 # --------------------------------------------------------------------------- state

@@ -13,8 +13,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "dagger", help="train a controller with DAgger: roll it out, label with the expert, retrain",
         description="Round 0 trains on --data; each later round rolls out the previous round's controller "
                     "(executing the force-aware expert's action with probability beta), labels every visited "
-                    "state with the expert, adds those episodes to the training split and retrains. Finished "
-                    "rounds are kept when the command is run again.")
+                    "state with the expert, adds those episodes to the training split and retrains. Run again, "
+                    "it keeps the finished rounds and continues an interrupted one.")
     p.add_argument("--out", type=Path, required=True, help="folder for round_<r>/ runs, data_<r>.hdf5 and dagger.json")
     add_training_options(p)
     p.add_argument("--rounds", type=int, default=3, help="rounds after round 0 (default 3)")
