@@ -229,6 +229,23 @@ def test_the_chunk_round_trips_through_the_checkpoint_and_the_export(chunked: di
     assert np.ptp(want[:, :, 0]) > 10 * TOLERANCE, "chunks barely vary: the comparison would prove nothing"
 
 
+def test_the_exported_file_states_its_inputs_and_its_chunk_shape(chunked: dict) -> None:
+    """The file's own description (metadata ``units`` and the model's doc string) gives each input
+    its shape and the output the graph's (B, H, 3); catches ``ee`` described as the chunk, and a
+    ``units`` that still says (B,3) for a chunked head."""
+    import onnx
+
+    model = onnx.load(str(chunked["ensemble"][1]))
+    props = {p.key: p.value for p in model.metadata_props}
+    h, dim = [d.dim_value for d in model.graph.output[0].type.tensor_type.shape.dim[1:]]
+    assert (h, dim) == (3, 3)
+    for text in (props["units"], model.doc_string):
+        inputs, _, output = text.partition(" -> ")
+        assert "ft float32 N, N*m (B,6)" in inputs and "ee float32 m base frame (B,3)" in inputs
+        assert output == f"action float32 m base frame chunk of the next {h} actions (B,{h},{dim})"
+        assert "chunk" not in inputs
+
+
 @pytest.mark.parametrize("name", ["ensemble", "receding"])
 def test_checkpoint_and_onnx_file_execute_the_chunk_identically(chunked: dict, name: str, tmp_path: Path) -> None:
     from pih.export import OnnxSource

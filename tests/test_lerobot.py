@@ -678,6 +678,15 @@ def test_frames_per_second_is_the_control_rate_and_must_be_whole() -> None:
         fps_of(EnvConfig(control_period=0.03))
 
 
+def test_a_dataset_at_another_rate_is_refused_with_the_required_period(foreign: tuple[Path, dict]) -> None:
+    """The refusal names the rate asked for and its period (40 fps: every 0.025 s), not pih's default 0.05 s."""
+    from pih.data.lerobot.reader import open_lerobot
+    from pih.errors import PihError
+
+    with pytest.raises(PihError, match=r"at 20 fps; pih's controllers act at 40 fps \(every 0\.025 s\)"):
+        open_lerobot(foreign[0], fps=40)
+
+
 # ------------------------------------------------------------------ killed writes
 def _killed_at_the_second(real):
     """``real`` for the first call, then a KeyboardInterrupt: the command killed mid-write."""

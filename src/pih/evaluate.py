@@ -426,7 +426,7 @@ def summarize(outcomes: Sequence[str], paper_outcomes: Sequence[str] | None = No
 
 
 TRACE_COLUMNS: dict[str, str] = {
-    "tip": "(T+1, 3) mm, base frame: the true peg tip after reset and after every step",
+    "tip": "(T+1, 3) mm, base frame: the measured peg tip (the encoders' ee; a compliant grip's deflection not in it)",
     "setpoint": "(T+1, 3) mm, base frame: the servo's set-point",
     "ft": "(T+1, 6) N, N*m: the F/T observation the policy saw",
     "depth": "(T+1,) mm below the rim while within the hole's radius of its axis, else 0",

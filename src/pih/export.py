@@ -65,6 +65,7 @@ head's file has :data:`CHUNK_KEY` too."""
 CHUNK_KEY = "chunking"
 """Metadata key of a chunked head's :class:`ChunkSpec` (JSON); absent: one action per prediction."""
 UNITS = "image uint8 RGB (B,H,W,3); ft float32 N, N*m (B,6); ee float32 m base frame (B,3) -> action float32 m base frame (B,3)"
+"""The ``units`` metadata (and the model's ``doc_string``) of a one-action head (:func:`units`: any head)."""
 PARITY_TOLERANCE = 1e-5
 """Largest |ONNX Runtime - PyTorch| action difference (m) :func:`export` accepts on its check inputs."""
 
@@ -179,12 +180,20 @@ def onnx_bytes(policy: "Policy", opset: int = OPSET) -> bytes:
             opset_version=opset, do_constant_folding=True, dynamo=False,
         )
     model = onnx.load_from_string(buffer.getvalue())
-    chunk = policy.chunking.size
-    units = UNITS if chunk == 1 else UNITS.replace("(B,3)", f"chunk of the next {chunk} actions (B,{chunk},3)")
-    model.producer_name, model.doc_string = "pih", f"pih controller {policy.spec.name}: {units}"
+    model.producer_name = "pih"
+    model.doc_string = f"pih controller {policy.spec.name}: {units(policy.chunking.size)}"
     onnx.helper.set_model_props(model, metadata(policy))
     onnx.checker.check_model(model, full_check=True)
     return model.SerializeToString()
+
+
+def units(chunk: int) -> str:
+    """:data:`UNITS` for a head of ``chunk`` actions: the inputs as they are, the output ``action``
+    (B,3), or for a chunked head the chunk of the next H actions (B,H,3)."""
+    if chunk == 1:
+        return UNITS
+    inputs, arrow, _ = UNITS.partition(" -> ")
+    return f"{inputs}{arrow}action float32 m base frame chunk of the next {chunk} actions (B,{chunk},3)"
 
 
 def metadata(policy: "Policy") -> dict[str, str]:
@@ -208,7 +217,7 @@ def metadata(policy: "Policy") -> dict[str, str]:
         "pih_format": EXPORT_FORMAT, "format_version": str(EXPORT_FORMAT_VERSION),
         "controller": json.dumps(policy.spec.to_dict()), "controller_name": policy.spec.name,
         "goal_independent": json.dumps(policy.spec.goal_independent), "inputs": json.dumps(list(policy.spec.keys)),
-        "env_config": json.dumps(policy.env_config), "provenance": json.dumps(source), "units": UNITS,
+        "env_config": json.dumps(policy.env_config), "provenance": json.dumps(source), "units": units(chunking.size),
         **({CHUNK_KEY: json.dumps(chunking.to_dict())} if chunking.size > 1 else {}),
     }
 

@@ -462,9 +462,10 @@ class PegInHoleEnv(gym.Env):
 
     def trace_state(self) -> dict[str, Any]:
         """What a per-step trace records besides the observation: the servo's ``setpoint`` (3,) m,
-        base frame; the true ``tip`` (3,) m; ``lateral_error`` (m) and ``depth`` (m, see
-        :meth:`depth`); ``contact`` (whether the peg touches anything now); ``contact_force``
-        (N, the last control period's mean wrench less the weight, the filtered reading)."""
+        base frame; the measured ``tip`` (3,) m (:meth:`tip`, the encoders: a compliant grip's
+        deflection is not in it); ``lateral_error`` (m) and ``depth`` (m, see :meth:`depth`);
+        ``contact`` (whether the peg touches anything now); ``contact_force`` (N, the last control
+        period's mean wrench less the weight, the filtered reading)."""
         return {
             "setpoint": self.robot.setpoint(self.data), "tip": self.tip(), "lateral_error": self.lateral_error(),
             "depth": self.depth(), "contact": bool(self.data.ncon > 0),

@@ -129,7 +129,7 @@ def open_lerobot(root: str | Path, image_key: str = L.IMAGE, fps: int | None = N
     required = fps if fps is not None else _required_fps(info)
     if info.get("fps") != required:
         raise PihError(f"LeRobot dataset {root} is at {info.get('fps')} fps; pih's controllers act at {required} "
-                       "fps (every 0.05 s): resample it first")
+                       f"fps (every {1 / required:g} s): resample it first")
     for key in ("data_path", "video_path"):
         if not isinstance(info.get(key), str):
             raise PihError(f"LeRobot dataset {root}: meta/info.json has no {key}")
