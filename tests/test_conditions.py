@@ -146,6 +146,33 @@ def test_a_changed_definition_gets_new_task_keys(monkeypatch: pytest.MonkeyPatch
     assert before["collect"] != after["collect"] and before["eval/expert/random"] != after["eval/expert/random"]
 
 
+def test_a_study_under_a_set_names_it_in_its_table_and_page_titles(monkeypatch: pytest.MonkeyPatch,
+                                                                      tmp_path: Path) -> None:
+    """table.md's and report.html's title name the study's condition set, a set registered later
+    too, so a sweep's ``OUT/<condition>/`` tables cannot pass for the ideal study's, and an epoch
+    count other than the preset's (``--epochs``); the ideal study's title is the one it always had."""
+    from pih.envs import conditions as registry
+    from pih.study import pipeline, report
+
+    monkeypatch.setitem(registry.CONDITIONS, "soft-grip",
+                        ConditionSet("soft-grip", "a compliant grip alone", grip_lateral_stiffness=5000.0))
+    smoke = PRESETS["smoke"]
+    ideal = (f"Table 2 of the paper beside ours (preset smoke: {smoke.demos} demos, {smoke.episodes} insertions x "
+             f"{smoke.seeds} seed(s) per network, encoder {smoke.encoder_weights}")
+    cases = (("ideal", None, ideal + ")"), ("noise", None, ideal + ", conditions noise)"),
+             ("soft-grip", None, ideal + ", conditions soft-grip)"),
+             ("ideal", smoke.epochs, ideal + ")"), ("noise", smoke.epochs + 3, ideal + f", {smoke.epochs + 3} epochs, "
+                                                                                    "conditions noise)"))
+    for k, (name, epochs, title) in enumerate(cases):
+        root = tmp_path / f"{k}-{name}"
+        root.mkdir()
+        settings = resolve("smoke", conditions=name, epochs=epochs)
+        pipeline._write_tables(root, settings, [], [])
+        pipeline._write_page(root, settings, [], [], [], report.Evals(), {})
+        assert (root / "table.md").read_text().splitlines()[0] == f"# {title}", name
+        assert f"<h1>{title}</h1>" in (root / "report.html").read_text(), name
+
+
 def test_only_a_randomised_look_gets_its_own_pretraining() -> None:
     """``visual`` and ``real`` pre-train the ``sim`` encoder on their own images; the other sets
     share the ideal encoder, so their studies' pretrain and feature keys are the ideal study's."""

@@ -289,6 +289,27 @@ def test_a_noise_injected_collection_keeps_its_executed_actions(tmp_path: Path) 
             assert (x is None and y is None) or np.array_equal(x, y), name
 
 
+def test_executed_actions_without_noise_settings_are_kept(demos: Path, tmp_path: Path) -> None:
+    """A file whose episodes hold executed actions but whose root has no ``noise`` settings (a
+    DAgger aggregate of clean demonstrations: the rollouts' executed actions beside the expert's
+    labels) exports them as ``executed_action`` and imports back to the same file."""
+    src = tmp_path / "aggregate.hdf5"
+    shutil.copyfile(demos, src)
+    with h5py.File(src, "a") as f:
+        assert "noise" not in f.attrs
+        actions = f["data/demo_3/actions"][()]
+        f.create_dataset("data/demo_3/executed_actions", data=actions + np.float32(1e-4))
+    out = tmp_path / "ds"
+    assert main(["export-dataset", "--data", str(src), "--format", "lerobot", "--out", str(out), "--no-progress"]) == 0
+    assert "executed_action" in _info(out)["features"]
+    row = next(r for r in _episodes(out) if r["pih/demo"] == "demo_3")
+    frames = _data(out).slice(row["dataset_from_index"], len(actions))
+    assert np.array_equal(_matrix(frames, "executed_action"), actions + np.float32(1e-4))
+    back = tmp_path / "back.hdf5"
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(out), "--out", str(back), "--no-progress"]) == 0
+    assert content_hash(back) == content_hash(src)
+
+
 def test_episodes_spread_over_files_and_chunks_round_trip(demos: Path, tmp_path: Path) -> None:
     """With tiny file limits every episode gets a file of its own, four files to a chunk."""
     from pih.data.lerobot.reader import import_lerobot

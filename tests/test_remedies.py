@@ -82,6 +82,47 @@ def test_an_unknown_remedy_is_one_line_and_exit_status_2(tmp_path: Path, capsys:
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.parametrize("collect, message", [
+    ({"expert": "force_aware"}, "unknown expert 'force_aware'"),
+    ({"noise_sigma": [0.0005] * 3}, "unknown collection setting 'noise_sigma'"),
+])
+def test_a_remedy_whose_collection_setting_would_be_dropped_is_refused_in_one_line(
+        collect: dict, message: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+        capsys: pytest.CaptureFixture) -> None:
+    """A remedy added to the table with a collection setting the ``collect`` task does not read (a
+    misspelt expert or key) is refused when the study is planned, naming the remedy, instead of
+    collecting the scripted expert's clean demonstrations under the remedy's name."""
+    from pih.cli import main
+    from pih.errors import PihError
+    from pih.study import remedies
+
+    monkeypatch.setitem(remedies.REMEDIES, "typo", remedies.Remedy("typo", "a remedy added later", collect=collect))
+    with pytest.raises(PihError, match=f"remedy 'typo': {message}"):
+        build_graph(dataclasses.replace(PRESETS["smoke"], remedies=("typo",)))
+    code = main(["reproduce", "--preset", "smoke", "--out", str(tmp_path / "s"), "--remedies", "typo"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
+    assert not list((tmp_path / "s").glob("data/*.hdf5"))
+
+
+def test_the_help_names_every_registered_remedy_and_its_horizons(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``pih reproduce --help`` lists every remedy of the table, one registered later too, and the
+    horizons beyond K = 1 each has."""
+    import argparse
+
+    from pih.cli import build_parser
+    from pih.study import remedies
+
+    monkeypatch.setitem(remedies.REMEDIES, "clip+shift", remedies.Remedy(
+        "clip+shift", "clipped inputs and shifted images", train={"input_conditioning": "clip", "augment": "shift"},
+        horizons=(1, 3)))
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    text = " ".join(next(a for a in sub.choices["reproduce"]._actions if a.dest == "remedies").help.split())
+    names = text.split("comma-separated names from ", 1)[1].split(", or all")[0].split(", ")
+    assert names == list(remedies.REMEDIES)
+    assert "(dart also at K = 2 and 3, clip+shift also at K = 3)" in text
+
+
 def test_noise_injection_also_gets_rows_at_k2_and_k3_with_the_eef() -> None:
     from pih.study.questions import remedy_questions
 

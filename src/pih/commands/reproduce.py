@@ -13,6 +13,10 @@ if TYPE_CHECKING:
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``reproduce`` and its options."""
+    from pih.study.remedies import REMEDIES  # the table itself (no torch, no MuJoCo): every name it holds
+
+    more = ", ".join(f"{name} also at K = {' and '.join(map(str, r.horizons[1:]))}"
+                     for name, r in REMEDIES.items() if r.horizons[1:])
     p = subparsers.add_parser(
         "reproduce", help="run the whole study and write Table 2 beside ours",
         description="Collect demonstrations (hole fixed), train EEf and the 21 networks (7 controllers x K = 1, 2, 3), "
@@ -36,8 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "confounder rows to a preset that has confounder rows (thorough)")
     p.add_argument("--remedies", default=None, metavar="LIST",
                    help="remedy rows beyond the paper for the goal-independent controllers (x.1, x.4, x.7), at K = 1 "
-                        "(dart also at K = 2 and 3): "
-                        "comma-separated names from dagger, dart, clip, shift, chunk, force-dart, dagger+dart, or all "
+                        f"({more}): comma-separated names from {', '.join(REMEDIES)}, or all "
                         "(pih.study.remedies); each is paired with the study's own network on the same starts")
     p.add_argument("--conditions", default="ideal", metavar="NAME",
                    help="testbed conditions of the collection and every evaluation (pih.envs.conditions): ideal "

@@ -205,6 +205,11 @@ class DemoFile:
             raise PihError(f"unknown key {key!r}; use one of {', '.join(ARRAY_KEYS)}")
         return self._read(f"data/{name}/{dataset_path(key)}")
 
+    def has_optional(self, name: str, key: str) -> bool:
+        """Whether demo ``name`` holds the optional array ``key`` (:data:`~pih.data.schema.OPTIONAL_KEYS`),
+        without reading it."""
+        return key in self._group(name)
+
     def episode(self, name: str) -> Episode:
         """Every array and attribute of demo ``name``."""
         group = self._group(name)

@@ -298,8 +298,17 @@ def _write_page(root: Path, settings: StudySettings, rows: Sequence[report.Row],
 
 
 def _title(settings: StudySettings) -> str:
+    """table.md's and report.html's title; it names a condition set other than ``ideal`` and an
+    epoch count other than the preset's (``--epochs``), so the preset's own study keeps the title
+    it always had."""
+    from pih.study.presets import PRESETS
+
+    preset = PRESETS.get(settings.preset)
+    epochs = "" if preset is not None and settings.epochs == preset.epochs else f", {settings.epochs} epochs"
+    conditions = "" if settings.conditions == "ideal" else f", conditions {settings.conditions}"
     return (f"Table 2 of the paper beside ours (preset {settings.preset}: {settings.demos} demos, "
-            f"{settings.episodes} insertions x {settings.seeds} seed(s) per network, encoder {settings.encoder_weights})")
+            f"{settings.episodes} insertions x {settings.seeds} seed(s) per network, encoder {settings.encoder_weights}"
+            f"{epochs}{conditions})")
 
 
 def _write_tables(root: Path, settings: StudySettings, rows: Sequence[report.Row],

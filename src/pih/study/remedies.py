@@ -35,7 +35,9 @@ class Remedy:
     description: str
     collect: Mapping[str, Any] = field(default_factory=dict)
     """Collection settings beyond the study's (``noise``: :class:`pih.data.noise.NoiseInjection`
-    as a dict; ``expert``: ``force-aware``); empty: the study's own demonstrations."""
+    as a dict; ``expert``: ``force-aware``); empty: the study's own demonstrations. A key or expert
+    the collection does not read is refused when the study is planned
+    (:func:`pih.study.tasks.check_collect_settings`)."""
     train: Mapping[str, Any] = field(default_factory=dict)
     """:class:`pih.train.TrainConfig` fields beyond the study's."""
     dagger: Mapping[str, Any] = field(default_factory=dict)

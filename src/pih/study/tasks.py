@@ -305,6 +305,23 @@ def _encoder_tasks(g: Graph, s: StudySettings, encoder: str) -> tuple[str, ...]:
     return deps + (f"features{suffix}",)
 
 
+COLLECT_KEYS: frozenset[str] = frozenset({"episodes", "seed", "hole", "noise", "expert", "conditions", "condition_set"})
+"""The parameters a ``collect`` task reads (:func:`_collect`)."""
+
+
+def check_collect_settings(settings: Mapping[str, Any], what: str) -> None:
+    """:class:`PihError` naming ``what`` unless a ``collect`` task reads every key of ``settings``
+    (a remedy's ``collect``) and knows its expert: anything else would be dropped silently, the
+    demonstrations collected without it."""
+    from pih.force_expert import FORCE_AWARE
+
+    unknown = sorted(set(settings) - COLLECT_KEYS)
+    if unknown:
+        raise PihError(f"{what}: unknown collection setting {unknown[0]!r}; known: {', '.join(sorted(COLLECT_KEYS))}")
+    if settings.get("expert", "scripted") not in ("scripted", FORCE_AWARE):
+        raise PihError(f"{what}: unknown expert {settings['expert']!r}; choose scripted or {FORCE_AWARE}")
+
+
 def _remedy_tasks(g: Graph, s: StudySettings, net: Network, study_encoder: tuple[str, ...]) -> None:
     """A remedy row's data (its own collection and features when it changes the demonstrations),
     its training (a ``train`` task, or a ``dagger`` task whose round 0 is the study's own network
@@ -314,6 +331,7 @@ def _remedy_tasks(g: Graph, s: StudySettings, net: Network, study_encoder: tuple
     remedy = get_remedy(net.remedy or "")
     deps = study_encoder
     if remedy.data_name is not None:
+        check_collect_settings(remedy.collect, f"remedy {remedy.name!r}")
         data = f"collect-{remedy.data_name}"
         if data not in g.tasks:
             g.add(Task(data, "collect", {"episodes": s.demos, "seed": s.collect_seed, "hole": "fixed", **remedy.collect,

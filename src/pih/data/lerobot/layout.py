@@ -41,8 +41,9 @@ FORCE = "observation.force"
 IMAGE = "observation.images.wrist"
 ACTION = "action"
 EXECUTED = "executed_action"
-"""Feature of a noise-injected collection (``pih collect --noise``): the set-point change the env
-executed, where ``action`` is the expert's clean label for the frame (DART)."""
+"""Feature of a file with executed actions (a noise-injected collection, ``pih collect --noise``, or
+a DAgger aggregate): the set-point change the env executed, where ``action`` is the expert's clean
+label for the frame (DART)."""
 PHASE = "phase"
 REWARD = "next.reward"
 DONE = "next.done"
@@ -100,8 +101,8 @@ def features(image_size: int, video_info: dict[str, Any], executed: bool = False
     """The ``info.json`` features of an exported pih dataset, in column order.
 
     ``image_size``: side of the square wrist frame, px; ``video_info``: the video's ``info`` block
-    (:func:`pih.data.lerobot.video.video_info`); ``executed``: the collection injected noise, so
-    the executed actions get their own feature (:data:`EXECUTED`) after ``action``.
+    (:func:`pih.data.lerobot.video.video_info`); ``executed``: the file has executed actions (noise
+    injection, DAgger rollouts), so they get their own feature (:data:`EXECUTED`) after ``action``.
     """
     vector = {key: {"dtype": "float32", "shape": [len(NAMES[key])], "names": list(NAMES[key])}
               for key in (STATE, FORCE, ACTION, EXECUTED)}

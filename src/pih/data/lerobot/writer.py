@@ -154,7 +154,7 @@ def _write_dataset(demos: DemoFile, root: Path, fps: int, repo_id: str, limits: 
 
     order = episode_order(demos)
     size = demos.env_config.scene.image_size
-    executed = bool(demos.attrs.get("noise"))
+    executed = bool(demos.attrs.get("noise")) or any(demos.has_optional(n, "executed_actions") for n in demos.demos)
     data = _DataWriter(root, int(limits.data_mb * MB), limits.chunks_size)
     video = VideoWriter(root, L.IMAGE, fps, size, int(limits.video_mb * MB), limits.chunks_size)
     totals = _Totals()
@@ -196,7 +196,7 @@ def frame_columns(episode: Episode, episode_index: int, first_index: int, fps: i
     """One episode's data-file columns by LeRobot feature, (T,) or (T, D), in info.json order.
 
     ``first_index``: dataset-wide ``index`` of its first frame; ``timestamp`` is ``frame_index / fps``
-    in float32 s. ``executed`` (a noise-injected collection): add :data:`layout.EXECUTED`, the
+    in float32 s. ``executed`` (a file with executed actions): add :data:`layout.EXECUTED`, the
     executed actions (T, 3) m, which for an episode the noise left alone are its labels.
     """
     t = episode.num_samples
