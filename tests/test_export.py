@@ -710,6 +710,7 @@ def test_int8_export_of_a_controller_without_an_image_is_refused_in_one_line(tra
     code = main(["export", "--checkpoint", str(trained["runs"]["eef"]), "--out", str(out), "--precision", "int8"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "no image encoder" in err[0] and "keep fp32" in err[0]
+    assert f"{trained['runs']['eef']}: the controller eef" in err[0], "the refusal names the checkpoint given"
     assert not out.exists() and not list(tmp_path.iterdir())
 
 

@@ -180,3 +180,23 @@ def test_the_remedies_table_puts_each_remedy_under_its_papers_recipe_row() -> No
                     ["| 1.7", "resnet+ft", "paper's recipe"], ["| 1.7@remedy-chunk", "resnet+ft", "chunk"],
                     ["| 1.7@remedy-clip", "resnet+ft", "clip"]]
     assert remedies_markdown([row("1.4", 4)], []) == []
+
+
+def test_the_remedies_figure_names_the_horizons_it_draws(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The figure's title gives the horizons of the groups it draws: K = 1 alone for K = 1 rows,
+    K = 1, 2 once a remedy row at K = 2 (dart's extra horizons) is in the table."""
+    from pih.envs.outcomes import OUTCOMES
+    from pih.study import remedy_report
+    from pih.study.report import Pooled, Row
+
+    def row(network_id: str, k: int) -> Row:
+        counts = {o: 0 for o in OUTCOMES} | {"full": 5, "touch": 5}
+        return Row(network_id, "", "resnet+ft", k, True, "random", Pooled(counts, 10))
+
+    titles: list[str] = []
+    monkeypatch.setattr(remedy_report, "save_figure",
+                        lambda fig, path: titles.append(fig.axes[0].get_title()) or path)
+    one = [row("1.4", 1), row("1.4@remedy-dart", 1)]
+    remedy_report.figure_remedies(one, tmp_path / "a.png")
+    remedy_report.figure_remedies(one + [row("2.4", 2), row("2.4@remedy-dart", 2)], tmp_path / "b.png")
+    assert titles == ["remedies for compounding error (K = 1)", "remedies for compounding error (K = 1, 2)"]

@@ -884,6 +884,9 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
     unavailable encoder weights. A finished run with ``resume=True`` is returned as it is.
     """
     spec = get_controller(cfg.controller)
+    if not spec.image and (cfg.augment != "none" or cfg.finetune):
+        option = f"augment {cfg.augment}" if cfg.augment != "none" else "finetune"
+        raise PihError(f"invalid training setting: {option} acts on the image, and {spec.name} reads none")
     replace = _prepare_out_dir(cfg)
     dataset = feats.read_dataset(cfg.data, array_keys(spec, cfg))
     env_config = dataset.env_config

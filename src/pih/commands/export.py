@@ -56,6 +56,18 @@ def _calibration_data(args: argparse.Namespace) -> Path:
     return path
 
 
+def _check_has_image(checkpoint: Path) -> None:
+    """:class:`PihError` before anything is exported when the checkpoint's controller reads no
+    image: int8 quantises the image trunk alone, so it would have nothing to quantise."""
+    from pih.errors import PihError
+    from pih.evaluate import read_checkpoint_config
+
+    spec = read_checkpoint_config(checkpoint).get("controller")
+    if isinstance(spec, dict) and spec.get("image") is False:
+        raise PihError(f"{checkpoint}: the controller {spec.get('name')} has no image encoder, so int8 (which "
+                       "quantises the image trunk) has nothing to quantise; keep fp32")
+
+
 def run(args: argparse.Namespace) -> int:
     """Export as ``args`` say; print one summary line per file written; exit status 0."""
     import dataclasses
@@ -81,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     if episodes < 0:
         raise PihError(f"--closed-loop must be 0 (no check) or a number of insertions, not {episodes}")
     _check_out(args.out, args.force)
+    _check_has_image(args.checkpoint)
     data = _calibration_data(args)
     with tempfile.TemporaryDirectory(prefix="pih-export-") as tmp:
         fp32, int8 = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"

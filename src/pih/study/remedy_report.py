@@ -64,8 +64,8 @@ def _order(row: Row) -> tuple[str, int, str]:
 
 
 def figure_remedies(rows: Sequence[Row], path: Path) -> Path:
-    """Full insertion % (Wilson 95% bars) per remedy, grouped by controller, hole random; the
-    paper's recipe first in each group."""
+    """Full insertion % (Wilson 95% bars) per remedy, grouped by network (controller and K), hole
+    random; the paper's recipe first in each group; the title names the horizons drawn."""
     import numpy as np
 
     table = remedy_rows(rows)
@@ -93,7 +93,9 @@ def figure_remedies(rows: Sequence[Row], path: Path) -> Path:
     labels = [next(r.controller for r in table if r.network_id == b) for b in bases]
     ax.set_xticks(range(len(bases)), [f"{b} {c}" for b, c in zip(bases, labels)])
     ax.axhline(98, color="black", lw=0.8, ls="--", label="98 % goal")
-    ax.set(ylim=(0, 115), ylabel="full insertion %, hole random", title="remedies for compounding error (K = 1)")
+    horizons = sorted({r.horizon for r in table if r.horizon is not None})
+    ax.set(ylim=(0, 115), ylabel="full insertion %, hole random",
+           title=f"remedies for compounding error (K = {', '.join(map(str, horizons))})")
     ax.set_yticks(range(0, 101, 20))
     ax.legend(fontsize=7, ncol=min(4, len(names) + 1), loc="upper center")
     return save_figure(fig, path)

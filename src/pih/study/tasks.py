@@ -38,6 +38,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from pih.errors import PihError
 from pih.io import atomic_path, locked, read_json, remove_stale_in, write_json
 from pih.policies.encoder_store import ENCODER_DIR
+from pih.policies.registry import get_controller
 from pih.provenance import git_commit
 from pih.study.paper_table import CONTROLLER_ORDER, HORIZONS, network_id, paper_row
 from pih.study.presets import CONFOUNDER_CONTROLLERS, StudySettings
@@ -194,7 +195,7 @@ def remedy_networks(settings: StudySettings, selection: Sequence[str] | None = N
 
 
 def _train_params(s: StudySettings, net: Network) -> dict:
-    image = net.controller != "eef"
+    image = get_controller(net.controller).image
     params = {"controller": net.controller, "horizon": net.horizon, "seed": net.seed,
               "encoder_weights": (net.encoder or s.encoder_weights) if image else None,
               "epochs": s.eef_epochs if not image else s.epochs, "patience": s.patience,
