@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -106,6 +107,19 @@ def _file(inputs: Inputs, name: str, text: str) -> str:
 def _folder(inputs: Inputs, name: str) -> str:
     path = inputs.tmp / name
     path.mkdir()
+    return str(path)
+
+
+def _fifo(inputs: Inputs, name: str) -> str:
+    path = inputs.tmp / name
+    os.mkfifo(path)
+    return str(path)
+
+
+def _loop(inputs: Inputs, name: str) -> str:
+    """A symbolic link to itself (ELOOP)."""
+    path = inputs.tmp / name
+    path.symlink_to(name)
     return str(path)
 
 
@@ -238,6 +252,22 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "out-below-a-file-export": (lambda i: ["export", "--checkpoint", str(i.checkpoint), "--out",
                                            _file(i, "not-a-folder", "x") + "/policy.onnx"],
                                 "not-a-folder is a file, not a folder", None),
+    # what the operating system refuses (an OS review, 2026-12-18): these ended in a traceback, or
+    # (a pipe or a device under --json --force or compare --out) were replaced by a regular file
+    "json-is-a-fifo-eval": (lambda i: _eval("--json", _fifo(i, "pipe"), "--force")(i),
+                            "pipe exists and is not a regular file", None),
+    "out-is-a-fifo-compare": (lambda i: ["compare", str(i.tmp / "a.json"), str(i.tmp / "b.json"), "--out",
+                                         _fifo(i, "pipe")], "pipe exists and is not a regular file", None),
+    "out-name-too-long-train": (lambda i: _train("{i.demos}", "--out", str(i.tmp / ("r" * 300)))(i),
+                                "File name too long; use a shorter name", None),
+    "json-name-too-long-eval": (lambda i: _eval("--json", str(i.tmp / ("e" * 300 + ".json")))(i),
+                                "File name too long; use a shorter name", None),
+    "out-below-a-symlink-loop-dagger": (lambda i: _dagger("--out", _loop(i, "loop") + "/dag")(i),
+                                        "loop is a symbolic link that leads nowhere (or loops)", None),
+    "out-is-a-symlink-loop-reproduce": (lambda i: ["reproduce", "--preset", "smoke", "--out", _loop(i, "loop"),
+                                                   "--no-progress"],
+                                        "loop is a symbolic link that leads nowhere (or loops)", None),
+    "dataset-is-a-symlink-loop": (lambda i: _train(_loop(i, "loop.hdf5"))(i), "loop.hdf5 does not exist", None),
     # no working OpenGL backend (a process of its own: the backend is chosen when pih is imported)
     "no-opengl-collect": (lambda i: ["collect", "--episodes", "2", "--workers", "1", "--out", str(i.tmp / "d.hdf5"),
                                      "--no-progress"], "no working OpenGL backend", NO_GL),
@@ -246,11 +276,13 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
 
 
 def snapshot(*roots: Path) -> dict[str, str]:
-    """Every path under ``roots`` -> the SHA-256 of its bytes (``dir`` for folders)."""
+    """Every path under ``roots`` -> the SHA-256 of its bytes (``dir`` for folders, the file type of
+    anything else: a pipe, a symbolic link that leads nowhere)."""
     out = {}
     for root in roots:
         for path in sorted(root.rglob("*")):
-            out[str(path)] = "dir" if path.is_dir() else hashlib.sha256(path.read_bytes()).hexdigest()
+            out[str(path)] = ("dir" if path.is_dir() else hashlib.sha256(path.read_bytes()).hexdigest()
+                              if path.is_file() else oct(stat.S_IFMT(path.lstat().st_mode)))
     return out
 
 
@@ -282,6 +314,37 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(case: str, demos: Path
     assert err.startswith(f"pih {argv[0]}: error: ") and message in err, err
     assert "Traceback" not in out + err
     assert snapshot(tmp_path, demos.parent, checkpoint) == before, "something was written or changed"
+
+
+def test_a_cache_folder_that_is_a_file_is_one_line(demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture) -> None:
+    """PIH_CACHE_DIR naming a file is one line naming it (not a traceback from mkdir), the file untouched."""
+    cache = tmp_path / "cache"
+    cache.write_text("keep me")
+    monkeypatch.setenv("PIH_CACHE_DIR", str(cache))
+    argv = _train(str(demos), controller="resnet")(Inputs(tmp_path, demos, Path("unused")))  # resnet caches features
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "PIH_CACHE_DIR" in err and f"{cache} is a file, not a folder" in err, err
+    assert cache.read_text() == "keep me"
+
+
+def test_a_full_disk_is_one_line_and_keeps_the_previous_file(demos: Path, tmp_path: Path) -> None:
+    """A write the file system refuses (here a 1 KiB file-size limit: EFBIG, as ENOSPC on a full disk)
+    is one line naming the file, exit status 2, and the file an earlier run wrote is still there, intact."""
+    import resource
+
+    old = tmp_path / "eval.json"
+    old.write_text('{"earlier": "record"}')
+    argv = ["eval", "--expert", "--episodes", "2", "--max-steps", "3", "--batch", "1", "--workers", "1",
+            "--json", str(old), "--force", "--no-progress"]
+    env = dict(os.environ, PIH_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "pih.cli", *argv], env=env, capture_output=True, text=True,
+                          timeout=300, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024)))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and f"{old}: File too large" in proc.stderr, proc.stderr
+    assert old.read_text() == '{"earlier": "record"}'
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["eval.json"]  # no temporary left
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -9,10 +9,19 @@ and exit with status 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 import traceback
 from typing import NoReturn
+
+REFUSALS = {errno.EACCES: "choose a path you may use", errno.EPERM: "choose a path you may use",
+            errno.EROFS: "choose a path you may use", errno.ENAMETOOLONG: "use a shorter name",
+            errno.ELOOP: "a symbolic link on the path loops", errno.ENOSPC: "free some space or write elsewhere",
+            errno.EDQUOT: "free some space or write elsewhere",
+            errno.EFBIG: "a file-size limit (ulimit -f) refused it; raise it or write elsewhere"}
+"""What the operating system refuses of a path the user named (errno -> what to do); such an
+:class:`OSError` carrying a file name is one line and exit status 2, every other one a traceback."""
 
 COMMANDS = ("collect", "train", "dagger", "eval", "reproduce", "export", "export_dataset", "import_dataset", "doctor",
             "pretrain", "sweep", "compare")
@@ -66,6 +75,13 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"pih {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:
+        if exc.errno not in REFUSALS or exc.filename is None:
+            raise
+        if args.debug:
+            traceback.print_exc()
+        print(f"pih {args.command}: error: {exc.filename}: {exc.strerror}; {REFUSALS[exc.errno]}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         how = ("rerun with --resume to continue" if args.command in RESUMABLE
                else "rerun the same command to continue" if args.command in CONTINUED_BY_RERUN

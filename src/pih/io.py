@@ -8,6 +8,7 @@ which readers ignore; :func:`remove_stale` deletes such leftovers for a target.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -45,11 +46,16 @@ def new_file_path(target: str | Path) -> Iterator[Path]:
 
 def file_in_the_way(path: str | Path) -> Path | None:
     """The first existing path of ``path`` and the folders above it, when it is not a folder (it
-    stops ``path`` from being made a folder); None when ``path`` can be one."""
+    stops ``path`` from being made a folder); None when ``path`` can be one. A symbolic link on the
+    way that leads nowhere (or loops) is a one-line :class:`PihError`."""
     path = Path(path)
     for p in (path, *path.parents):
         if p.exists():
             return None if p.is_dir() else p
+        if p.is_symlink():  # a link to nothing, or a loop: nothing can be made there
+            where = f"{path}" if p == path else f"{path}: {p}"
+            raise PihError(f"{where} is a symbolic link that leads nowhere (or loops); remove it or choose "
+                           "another path")
     return None
 
 
@@ -64,10 +70,12 @@ def check_folder(path: str | Path, what: str) -> None:
 
 def check_file(path: str | Path, what: str) -> None:
     """A one-line :class:`PihError` naming ``what`` (``--json``) when ``path`` cannot be written as
-    a file: it is a folder, or a folder above it is a file."""
+    a file: it is a folder or another non-regular file (a device, a pipe), or a folder above it is a file."""
     path = Path(path)
     if path.is_dir():
         raise PihError(f"{what} {path} is a folder; give a file name")
+    if path.exists() and not path.is_file():
+        raise PihError(f"{what} {path} exists and is not a regular file (a device, pipe or socket); give a file name")
     blocker = file_in_the_way(path.parent)
     if blocker is not None:
         raise PihError(f"{what} {path}: {blocker} is a file, not a folder")
@@ -77,14 +85,20 @@ def check_file(path: str | Path, what: str) -> None:
 def _written_beside(target: Path, publish: Callable[[Path, Path], None]) -> Iterator[Path]:
     """A temporary file beside ``target`` to write; once written and synced, ``publish(tmp,
     target)`` puts it in place; the temporary file is removed either way. A target that is a
-    folder, or whose parent cannot be one, is a one-line :class:`PihError` before anything is written."""
+    folder, a device or a pipe, or whose parent cannot be a folder, is a one-line :class:`PihError`
+    before anything is written; a full disk names ``target`` in its :class:`OSError`."""
     if target.is_dir():
         raise PihError(f"cannot write {target}: it is a folder")
+    if target.exists() and not target.is_file():  # os.replace would put a file in place of a device or pipe
+        raise PihError(f"cannot write {target}: it exists and is not a regular file; choose another path")
     blocker = file_in_the_way(target.parent)
     if blocker is not None:
         raise PihError(f"cannot write {target}: {blocker} is a file, not a folder")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.name}.", dir=target.parent)
+    except OSError as exc:  # name the target, not the temporary file the OS refused
+        raise OSError(exc.errno, exc.strerror, str(target)) from exc
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -93,6 +107,10 @@ def _written_beside(target: Path, publish: Callable[[Path, Path], None]) -> Iter
             os.fsync(f.fileno())
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private; artefacts are not
         publish(tmp_path, target)
+    except OSError as exc:
+        if exc.filename is None and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):  # a full disk
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc
+        raise
     finally:
         tmp_path.unlink(missing_ok=True)
 

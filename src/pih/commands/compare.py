@@ -29,12 +29,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def run(args: argparse.Namespace) -> int:
     """Compare, print the Markdown and one summary line."""
     from pih.errors import PihError
-    from pih.io import atomic_path, write_json
+    from pih.io import atomic_path, check_file, write_json
     from pih.study.compare import compare_studies, comparison_json, comparison_markdown, load_study
 
-    for path in (args.out, args.json):
-        if path is not None and path.is_dir():
-            raise PihError(f"{path} is a folder; give a file name")
+    for flag, path in (("--out", args.out), ("--json", args.json)):
+        if path is not None:
+            check_file(path, flag)
     from pih.study import compare_evals as evals
 
     if evals.is_eval_side(args.a) != evals.is_eval_side(args.b):

@@ -273,7 +273,7 @@ def file_identity(path: Path) -> tuple | None:
     try:
         resolved = path.resolve()
         st = resolved.stat()
-    except OSError:
+    except (OSError, RuntimeError):  # RuntimeError: a symbolic link loop (Python < 3.13)
         return None
     return (str(resolved), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 

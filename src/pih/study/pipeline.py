@@ -94,6 +94,9 @@ def _prepare_root(root: Path, force: bool) -> None:
 def reproduce(settings: StudySettings, options: Options) -> StudyRun:
     """Run (or resume) the study described by ``settings`` in ``options.root``; write its report."""
     start, started_at = time.perf_counter(), datetime.now(timezone.utc)
+    from pih.io import check_folder
+
+    check_folder(options.root, "--out")  # before resolve(), which a symbolic link loop stops
     root = Path(options.root).resolve()
     selection = check_selection(options.selection)
     check_executor(options.executor, options.address)
