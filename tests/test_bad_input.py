@@ -329,6 +329,23 @@ def test_a_cache_folder_that_is_a_file_is_one_line(demos: Path, tmp_path: Path, 
     assert cache.read_text() == "keep me"
 
 
+def test_a_full_disk_under_a_weights_file_is_one_line_naming_it(demos: Path, tmp_path: Path) -> None:
+    """The safetensors files (a training's state and model, features, encoders) are written by
+    Python: a full disk (here a 16 KiB file-size limit, EFBIG) is one line naming the weights file,
+    exit status 2, not safetensors' own error without errno or path."""
+    import resource
+
+    out = tmp_path / "run"
+    argv = _train(str(demos), controller="eef")(Inputs(tmp_path, demos, Path("unused")))
+    env = dict(os.environ, PIH_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "pih.cli", *argv], env=env, capture_output=True, text=True,
+                          timeout=300, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (16384, 16384)))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"{out}/state.safetensors: File too large" in proc.stderr, proc.stderr
+    assert not list(out.glob(".tmp-*")), "the refused write leaves no temporary file"
+
+
 def test_a_full_disk_is_one_line_and_keeps_the_previous_file(demos: Path, tmp_path: Path) -> None:
     """A write the file system refuses (here a 1 KiB file-size limit: EFBIG, as ENOSPC on a full disk)
     is one line naming the file, exit status 2, and the file an earlier run wrote is still there, intact."""

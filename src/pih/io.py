@@ -181,6 +181,18 @@ def write_json(target: str | Path, obj: Any, compact: bool = False) -> None:
         tmp.write_text(text + "\n")
 
 
+def write_safetensors(target: str | Path, tensors: dict[str, Any], metadata: dict[str, str] | None = None) -> None:
+    """Write ``tensors`` (name -> contiguous CPU :class:`torch.Tensor`) as a safetensors file,
+    atomically; the bytes of ``safetensors.torch.save_file``, written by Python so that a full
+    disk is an :class:`OSError` naming ``target`` (safetensors' own writer raises an error with
+    neither errno nor path)."""
+    from safetensors.torch import save
+
+    data = save(tensors, metadata=metadata)
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(data)
+
+
 def read_json(path: str | Path, what: str = "file") -> Any:
     """Read JSON, turning a missing or corrupt file into a one-line :class:`PihError`."""
     path = Path(path)

@@ -55,7 +55,7 @@ from pih.data import features as feats
 from pih.data.augment import AUGMENTATIONS, DEFAULT_COPIES, DEFAULT_PAD, MAX_PAD, random_shift_torch
 from pih.data.demos import SplitArrays
 from pih.errors import PihError
-from pih.io import atomic_path, read_json, write_json
+from pih.io import atomic_path, read_json, write_json, write_safetensors
 from pih.optim import LeanAdam
 from pih.policies.chunking import CHUNK_EXECUTIONS, DEFAULT_DECAY, ChunkSpec
 from pih.policies.conditioning import INPUT_CONDITIONING
@@ -592,7 +592,6 @@ class LoopState:
 
 def _save_state(out: Path, model: torch.nn.Module, best: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
                 generator: torch.Generator, loop: LoopState) -> None:
-    from safetensors.torch import save_file
 
     tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
     tensors.update({f"best/{k}": v for k, v in best.items()})
@@ -601,8 +600,7 @@ def _save_state(out: Path, model: torch.nn.Module, best: dict[str, torch.Tensor]
         tensors.update({f"optim/{i}/{name}": torch.as_tensor(v) for name, v in slots.items()})
     tensors["rng"] = generator.get_state()
     meta = {"loop": json.dumps(dataclasses.asdict(loop)), "optim_slots": json.dumps(sorted(opt["state"]))}
-    with atomic_path(out / STATE_FILE) as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp), metadata=meta)
+    write_safetensors(out / STATE_FILE, {k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=meta)
 
 
 def _load_state(out: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
@@ -831,15 +829,13 @@ def _content_ids(header: Mapping[str, Any]) -> dict[str, str | None]:
 def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None,
             fingerprint: str, content: Mapping[str, str | None]) -> dict:
     """Write model.safetensors, the plot and summary.json (last); returns the summary."""
-    from safetensors.torch import save_file
 
     out, cfg = run.cfg.out, run.cfg
     module = _final_module(run, best, encoder)
-    with atomic_path(out / MODEL_FILE) as tmp:
-        frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)
-        save_file({k: v.contiguous() for k, v in module.state_dict().items()
-                   if not (frozen and k.startswith("encoder."))}, str(tmp),
-                  metadata=model_metadata(run.spec, cfg, fingerprint, content))
+    frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)
+    write_safetensors(out / MODEL_FILE, {k: v.contiguous() for k, v in module.state_dict().items()
+                                         if not (frozen and k.startswith("encoder."))},
+                      metadata=model_metadata(run.spec, cfg, fingerprint, content))
     summary = {
         "controller": run.spec.name, "horizon": cfg.horizon, "loss_unit": LOSS_UNIT,
         "best_epoch": loop.best_epoch, "epochs_run": loop.epoch, "stopped_early": loop.epoch < cfg.epochs,

@@ -32,7 +32,7 @@ from pih.data.demos import DemoFile, SplitArrays, open_demos
 from pih.data.hdf5 import file_identity
 from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
-from pih.io import atomic_path, locked, remove_stale
+from pih.io import locked, remove_stale, write_safetensors
 from pih.paths import cache_dir
 from pih.policies.encoders import (ENCODER_ARCH, EncoderWeights, ImageEncoder, InferenceFn, file_sha256,
                                    inference_encoder)
@@ -236,11 +236,8 @@ def _save_features(target: Path, features: dict[str, torch.Tensor], info: dict) 
     bytes do not depend on safetensors' map order)."""
     import json
 
-    from safetensors.torch import save_file
-
-    with atomic_path(target) as tmp:
-        save_file({k: v.contiguous() for k, v in features.items()}, str(tmp),
-                  metadata={"pih": json.dumps(info, sort_keys=True)})
+    write_safetensors(target, {k: v.contiguous() for k, v in features.items()},
+                      metadata={"pih": json.dumps(info, sort_keys=True)})
 
 
 def _masked_demos(demos: DemoFile) -> list[str]:

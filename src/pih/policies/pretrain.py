@@ -264,15 +264,12 @@ def summary_line(record: dict) -> str:
 
 def _save(path: Path, state: dict, record: dict, kind: str = "pih-sim-encoder") -> None:
     """Sidecar first, weights last: the weights file's presence means the pair is complete."""
-    from safetensors.torch import save_file
-
-    from pih.io import atomic_path, write_json
+    from pih.io import write_json, write_safetensors
 
     write_json(path.with_suffix(".json"), record)
-    with atomic_path(path) as tmp:
-        # One metadata key: safetensors writes a metadata map in hash order, which differs between runs.
-        info = {"kind": kind, "format_version": FORMAT_VERSION, "architecture": "torchvision resnet18 without fc"}
-        save_file(state, str(tmp), metadata={"pih": json.dumps(info, sort_keys=True)})
+    # One metadata key: safetensors writes a metadata map in hash order, which differs between runs.
+    info = {"kind": kind, "format_version": FORMAT_VERSION, "architecture": "torchvision resnet18 without fc"}
+    write_safetensors(path, state, metadata={"pih": json.dumps(info, sort_keys=True)})
 
 
 # --------------------------------------------------------------------------- poses and rendering
