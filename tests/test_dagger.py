@@ -281,6 +281,40 @@ def test_a_rerun_removes_the_temporary_aggregate_a_killed_write_left(dagger_run:
     assert not stale.exists()
 
 
+def test_a_second_dagger_on_a_folder_being_written_is_refused_and_leaves_it_intact(dagger_run: DaggerConfig,
+                                                                                   tmp_path: Path) -> None:
+    """While one pih dagger writes its folder (here paused before round 1's training, its aggregate
+    written), a second on that --out is one line that touches nothing; the first then finishes."""
+    import threading
+
+    cfg, paused, go, failed = _one_short_round(dagger_run, tmp_path / "d"), threading.Event(), threading.Event(), []
+
+    def pausing(c: TrainConfig, progress: bool) -> Path:
+        paused.set()
+        go.wait(60)
+        return _train(c, progress)
+
+    def first() -> None:
+        try:
+            run_dagger(cfg, workers=1, progress=False, train_fn=pausing)
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            failed.append(exc)
+
+    thread = threading.Thread(target=first)
+    thread.start()
+    try:
+        assert paused.wait(120), "the first run never reached round 1's training"
+        before = {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()}
+        with pytest.raises(PihError, match="another pih dagger is writing"):
+            run_dagger(cfg, workers=1, progress=False, train_fn=_train)
+        assert {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()} == before
+    finally:
+        go.set()
+        thread.join(120)
+    assert not failed, failed
+    assert [r["round"] for r in json.loads((cfg.out / DAGGER_FILE).read_text())["rounds"]] == [0, 1]
+
+
 def test_an_out_folder_that_is_not_a_dagger_run_keeps_its_files(dagger_run: DaggerConfig, tmp_path: Path) -> None:
     """``--out`` naming an existing folder pih dagger did not write (here one already holding a
     ``data_1.hdf5``) is refused in one line naming what it holds, before anything is written."""

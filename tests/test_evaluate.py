@@ -282,6 +282,33 @@ def test_cli_passes_seed_batch_trace_and_the_auto_hole_to_the_evaluation(tmp_pat
     assert capsys.readouterr().out.startswith("expert: 2 episodes, hole fixed, seed 5: full 0% ")
 
 
+def test_cli_keeps_a_record_another_process_wrote_meanwhile_unless_forced(tmp_path: Path, capsys,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A --json file that appears while the evaluation runs (another pih eval of the same path
+    finishing first) is never replaced without --force: one line, exit status 2, that record kept
+    as it was and no temporary file left; with --force the new record replaces it."""
+    import pih.evaluate as evaluate_mod
+
+    out, real = tmp_path / "eval.json", evaluate_mod.evaluate
+
+    def another_process_finishes_first(*args, **kwargs):
+        record = real(*args, **kwargs)
+        out.write_text("the other record")
+        return record
+
+    monkeypatch.setattr(evaluate_mod, "evaluate", another_process_finishes_first)
+    argv = ["eval", "--expert", "--episodes", "1", "--max-steps", "2", "--workers", "1", "--json", str(out),
+            "--no-progress"]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "appeared while it was being written" in err, err
+    assert out.read_text() == "the other record" and [p.name for p in tmp_path.iterdir()] == ["eval.json"]
+    out.unlink()
+    assert main([*argv, "--force"]) == 0
+    assert json.loads(out.read_text())["policy"] == "expert"
+
+
 def test_cli_defaults_are_the_ones_its_help_states_and_the_librarys(cli_help: dict) -> None:
     """``pih eval`` without options runs 20 insertions (the paper's), seed 0, lockstep chunks of 10 (results
     depend on it), the env's 150-step limit, no traces, hole auto, as its help says, and these are

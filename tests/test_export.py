@@ -245,6 +245,25 @@ def test_export_keeps_an_existing_file_without_force(trained: dict, tmp_path: Pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]  # no temporary file left
 
 
+def test_export_keeps_a_file_another_process_wrote_meanwhile_without_force(trained: dict, tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """An --out file that appears while the export runs (another pih export of the same path
+    finishing first) is kept without --force: one line, exit status 2, no temporary file left."""
+    import pih.export as export_mod
+
+    out, real = tmp_path / "policy.onnx", export_mod.onnx_bytes
+
+    def another_process_finishes_first(policy, opset=export_mod.OPSET):
+        out.write_bytes(b"the other export")
+        return real(policy, opset)
+
+    monkeypatch.setattr(export_mod, "onnx_bytes", another_process_finishes_first)
+    code, err = run_cli(["export", "--checkpoint", str(trained["runs"]["eef"]), "--out", str(out)], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "appeared while it was being written" in err, err
+    assert out.read_bytes() == b"the other export" and sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]
+
+
 def _shifted(model_bytes: bytes, shift: float) -> bytes:
     """The serialised exported graph with ``shift`` metres added to every action (metadata kept)."""
     import onnx

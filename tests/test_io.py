@@ -49,6 +49,24 @@ def test_a_new_file_is_never_put_over_one_that_appeared_meanwhile(tmp_path: Path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.hdf5", "new.hdf5"], "no temporary file left"
 
 
+def test_a_new_file_is_written_on_a_file_system_without_hard_links(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the file system refuses hard links (vfat, some network shares), a record written without
+    --force still lands, whole and alone; one already there is still kept."""
+    import os
+
+    def no_links(src: object, dst: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    write_json(tmp_path / "eval.json", {"n": 2}, replace=False)
+    assert (tmp_path / "eval.json").read_text() == '{\n  "n": 2\n}\n'
+    with pytest.raises(PihError, match="appeared while it was being written"):
+        write_json(tmp_path / "eval.json", {"n": 3}, replace=False)
+    assert (tmp_path / "eval.json").read_text() == '{\n  "n": 2\n}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json"], "no temporary file left"
+
+
 def test_remove_stale_deletes_only_the_leftovers_of_its_target(tmp_path: Path) -> None:
     target = tmp_path / "feat.safetensors"
     for name in (".tmp-feat.safetensors.a1", ".tmp-feat.safetensors.b2", ".tmp-feat.safetensors2.c3",

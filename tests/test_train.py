@@ -342,6 +342,63 @@ def test_existing_output_is_refused_unless_forced(demos: Path, tmp_path: Path) -
     assert (other / "precious.txt").exists()
 
 
+@pytest.mark.parametrize("flags", [[], ["--force"], ["--resume"]], ids=["plain", "force", "resume"])
+def test_a_second_train_on_a_run_being_written_is_refused_and_leaves_it_intact(
+        demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+        flags: list[str]) -> None:
+    """While one run writes its folder (here caught between writing its checkpoint and renaming it
+    in place), a second pih train on that --out, with or without --force or --resume, is one line
+    and exit status 2 that deletes nothing; the first then finishes as a whole run."""
+    import threading
+
+    from safetensors.torch import save
+
+    from pih.io import atomic_path
+
+    out, writing, go, failed = tmp_path / "run", threading.Event(), threading.Event(), []
+
+    def paused(target: Path, tensors: dict, metadata: dict | None = None) -> None:
+        """pih.io.write_safetensors, paused once between the temporary checkpoint and its rename."""
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(save(tensors, metadata=metadata))
+            if Path(target).name == "state.safetensors" and not writing.is_set():
+                writing.set()
+                go.wait(60)
+
+    monkeypatch.setattr(train_mod, "write_safetensors", paused)
+
+    def first() -> None:
+        try:
+            train(_cfg(demos, out, "eef", epochs=2), progress=False)
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            failed.append(exc)
+
+    thread = threading.Thread(target=first)
+    thread.start()
+    try:
+        assert writing.wait(60), "the first run never wrote its checkpoint"
+        before = sorted(p.name for p in out.iterdir())
+        capsys.readouterr()
+        assert main(["train", "--data", str(demos), "--controller", "eef", "--out", str(out), "--epochs", "1",
+                     "--encoder-weights", "random", *flags]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "another pih train is writing" in err, err
+        assert sorted(p.name for p in out.iterdir()) == before, "the refused run deleted a file of the first"
+    finally:
+        go.set()
+        thread.join(60)
+    assert not failed, failed
+    assert json.loads((out / "summary.json").read_text())["epochs_run"] == 2
+    assert Policy.load(out).spec.name == "eef" and not list(out.glob(".tmp-*"))
+
+
+def test_a_run_refused_before_it_writes_leaves_no_folder(tmp_path: Path) -> None:
+    """A run whose inputs are refused creates no --out folder (nor the folders above it)."""
+    with pytest.raises(PihError, match="does not exist"):
+        train(_cfg(tmp_path / "missing.hdf5", tmp_path / "a" / "b" / "run", "eef"), progress=False)
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("bad, message", [
     ({"data": "missing.hdf5"}, "does not exist"), ({"horizon": 2}, "needs the EEf model"),
     ({"controller": "resnet+ft", "encoder_weights": "missing.safetensors"}, "no such file"),

@@ -266,18 +266,29 @@ def read_rollouts(aggregate: Path, demos_path: Path) -> list[Episode]:
 def run_dagger(cfg: DaggerConfig, workers: int, progress: bool = True,
                train_fn: Callable[..., Path] | None = None) -> dict[str, Any]:
     """Run the DAgger loop of ``cfg`` (see the module docstring); returns ``dagger.json``'s content.
-    ``train_fn(config, progress)`` trains one round (default :func:`pih.train.train`)."""
+    ``train_fn(config, progress)`` trains one round (default :func:`pih.train.train`). The folder is
+    locked while the loop writes it: a second pih dagger on the same --out is refused in one line."""
+    from pih.io import check_folder, locked_folder
+
+    check_folder(cfg.out, "--out")
+    with locked_folder(cfg.out) as free:
+        if not free:
+            raise PihError(f"another pih dagger is writing {cfg.out}; wait for it or choose another --out")
+        return _run_rounds(cfg, workers, progress, train_fn)
+
+
+def _run_rounds(cfg: DaggerConfig, workers: int, progress: bool,
+                train_fn: Callable[..., Path] | None) -> dict[str, Any]:
+    """:func:`run_dagger`'s loop, with ``cfg.out`` locked."""
     from tqdm import tqdm
 
     from pih.data.demos import open_demos
-    from pih.io import check_folder
     from pih.train import CONFIG_FILE, SUMMARY_FILE, ResumeRefused, train
 
     train_fn = train_fn or train
     out = cfg.out
     demos_path = Path(cfg.train.data)
     open_demos(demos_path).close()  # a bad file fails here, before anything is written
-    check_folder(out, "--out")
     _check_continuable(out, cfg)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_in(out)  # a killed aggregate write's temporary file holds nothing

@@ -97,7 +97,7 @@ def export(checkpoint: str | Path, out: str | Path, force: bool = False, opset: 
     on a few inputs. Raises :class:`PihError` when the checkpoint is missing or invalid, ``out``
     exists and ``force`` is false, or ``out`` is a folder.
     """
-    from pih.io import atomic_path
+    from pih.io import output_path
     from pih.policies.policy import Policy
 
     start = time.perf_counter()
@@ -106,7 +106,7 @@ def export(checkpoint: str | Path, out: str | Path, force: bool = False, opset: 
     policy = Policy.load(checkpoint)
     model_bytes = onnx_bytes(policy, opset)
     inputs = check_inputs(policy.spec, _image_shape(policy.env_config))
-    with atomic_path(out) as tmp:
+    with output_path(out, force) as tmp:  # without force, never over a file another process wrote meanwhile
         tmp.write_bytes(model_bytes)
         diff = max_abs_diff(policy, OnnxPolicy(tmp), inputs)
         if not diff <= PARITY_TOLERANCE:

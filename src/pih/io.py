@@ -33,15 +33,33 @@ def new_file_path(target: str | Path) -> Iterator[Path]:
     target = Path(target)
     if target.exists():
         raise PihError(f"{target} already exists; choose a new --out (it is never overwritten)")
-
-    def link(tmp: Path, final: Path) -> None:
-        try:
-            os.link(tmp, final)
-        except FileExistsError:
-            raise PihError(f"{final} appeared while it was being written; it was left as it is") from None
-
-    with _written_beside(target, link) as tmp:
+    with _written_beside(target, _link_new) as tmp:
         yield tmp
+
+
+@contextlib.contextmanager
+def output_path(target: str | Path, force: bool) -> Iterator[Path]:
+    """The file a command with ``--force`` writes: with ``force`` :func:`atomic_path` (replaced);
+    without, never put over a file found there when the write ends (another process's, written
+    since the command checked ``target``): a one-line :class:`PihError`, that file left as it is."""
+    with _written_beside(Path(target), os.replace if force else _link_new) as tmp:
+        yield tmp
+
+
+def _link_new(tmp: Path, final: Path) -> None:
+    """Hard-link the finished ``tmp`` to ``final``, which must not exist (checked by the link itself;
+    on a file system without hard links, checked just before the rename)."""
+    try:
+        os.link(tmp, final)
+        return
+    except FileExistsError:
+        pass
+    except OSError:
+        if not final.exists():
+            os.replace(tmp, final)
+            return
+    raise PihError(f"{final} appeared while it was being written; it was left as it is (another process "
+                   "wrote it meanwhile)")
 
 
 def file_in_the_way(path: str | Path) -> Path | None:
@@ -170,14 +188,44 @@ def locked(lock_file: str | Path, blocking: bool = True) -> Iterator[bool]:
         os.close(fd)
 
 
-def write_json(target: str | Path, obj: Any, compact: bool = False) -> None:
+@contextlib.contextmanager
+def locked_folder(folder: str | Path) -> Iterator[bool]:
+    """Create ``folder`` and hold an exclusive ``flock`` on the folder itself for the block (nothing
+    is written in it); yields False at once when another process holds it. When the block fails,
+    the folders this call created are removed again while they are empty. The kernel releases the
+    lock when the holder dies."""
+    import fcntl
+
+    folder = Path(folder)
+    created = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        except BaseException:
+            with contextlib.suppress(OSError):  # rmdir removes only an empty folder: nothing written is lost
+                for path in created:
+                    path.rmdir()
+            raise
+    finally:
+        os.close(fd)
+
+
+def write_json(target: str | Path, obj: Any, compact: bool = False, replace: bool = True) -> None:
     """Write ``obj`` as JSON, atomically: indented (files a person reads: configs, summaries,
     markers), or with ``compact`` on one line without spaces (the large machine-read records:
     evaluation records with their traces, a study's ``results.json``; a quarter of the indented
-    size, and written by ``json``'s C encoder, about 4x faster)."""
+    size, and written by ``json``'s C encoder, about 4x faster). ``replace`` off: an existing
+    ``target`` is never replaced (:func:`output_path`)."""
     text = (json.dumps(obj, separators=(",", ":"), default=_jsonable) if compact
             else json.dumps(obj, indent=2, sort_keys=False, default=_jsonable))
-    with atomic_path(target) as tmp:
+    with output_path(target, force=replace) as tmp:
         tmp.write_text(text + "\n")
 
 

@@ -876,20 +876,36 @@ def train(cfg: TrainConfig, progress: bool = True, feature_threads: int | None =
     beyond fp32 rounding of the features.
 
     Raises :class:`PihError` for a wrong controller name, a dataset without the keys the
-    controller needs, a missing EEf for K > 1, an existing ``out`` without resume/force, or
-    unavailable encoder weights. A finished run with ``resume=True`` is returned as it is.
+    controller needs, a missing EEf for K > 1, an existing ``out`` without resume/force, an ``out``
+    another process is training into (the folder is locked while a run writes it), or unavailable
+    encoder weights. A finished run with ``resume=True`` is returned as it is.
     """
+    from pih.io import check_folder, locked_folder
+
     spec = get_controller(cfg.controller)
     if not spec.image and (cfg.augment != "none" or cfg.finetune):
         option = f"augment {cfg.augment}" if cfg.augment != "none" else "finetune"
         raise PihError(f"invalid training setting: {option} acts on the image, and {spec.name} reads none")
+    check_folder(cfg.out, "--out")
+    with locked_folder(cfg.out) as free:  # held while this run writes the folder
+        if not free:
+            raise PihError(f"another pih train is writing {cfg.out}; wait for it or choose another --out")
+        return _train(cfg, spec, progress, feature_threads)
+
+
+def _train(cfg: TrainConfig, spec: ControllerSpec, progress: bool, feature_threads: int | None) -> Path:
+    """:func:`train`'s work, with the run folder ``cfg.out`` locked."""
     replace = _prepare_out_dir(cfg)
     dataset = feats.read_dataset(cfg.data, array_keys(spec, cfg))
     env_config = dataset.env_config
     eef_net, eef_record = _load_eef(cfg, env_config)
     weights = run_encoder_weights(cfg.encoder_weights, env_config, progress) if spec.image else None
-    if replace:  # every input has loaded: only now is the old run given up
-        shutil.rmtree(cfg.out)
+    if replace:  # every input has loaded: only now is the old run given up (the locked folder stays)
+        for path in cfg.out.iterdir():
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
     fingerprint = feats.dataset_fingerprint(cfg.data)
     header = _run_header(cfg, spec, fingerprint, weights, eef_record, env_config)
     resuming = cfg.resume and (cfg.out / CONFIG_FILE).is_file()

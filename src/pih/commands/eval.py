@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     record = evaluate(source, settings, workers=workers, env_config=env_config, video_dir=args.video,
                       progress=not args.no_progress)
     if args.json is not None:
-        write_json(args.json, record, compact=True)
+        write_json(args.json, record, compact=True, replace=args.force)  # never over another process's file
     where = f" -> {args.json}" if args.json is not None else ""
     print(f"{summary_line(record)} [{record['timing']['wall_s']:.1f} s]{where}")
     if args.video is not None:

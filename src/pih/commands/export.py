@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from pih.closed_loop_check import EPISODES, closed_loop_check
     from pih.errors import PihError
     from pih.export import _check_out, export
-    from pih.io import atomic_path
+    from pih.io import output_path
 
     if args.precision == "fp32":
         if args.closed_loop is not None:
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                 raise PihError(f"int8 export loses in closed loop: {check.effect.effect:+.1f} points of full insertion "
                                f"against fp32 over {check.effect.n} paired insertions (open loop: p99 "
                                f"{summary.error.p99_mm:.3f} mm); keep fp32")
-        with atomic_path(args.out) as out:
+        with output_path(args.out, args.force) as out:
             shutil.copyfile(int8, out)
         print(dataclasses.replace(summary, out=args.out).line())  # what was written, where
     return 0
