@@ -553,3 +553,27 @@ def test_env_pool_reuses_one_configuration_and_closes_the_rest() -> None:
     late = [_FakeEnv()]
     pool.give(b, None, late)
     assert late[0].closed and len(pool) == 0, "envs of a configuration the pool moved on from are closed"
+
+
+@dataclasses.dataclass(frozen=True)
+class _ImageSource(_FunctionSource):
+    """A :class:`_FunctionSource` whose policy reads the wrist image too: its envs render."""
+
+    def keys(self) -> tuple[str, ...]:
+        return ("image", "ft", "ee")
+
+    def load(self):
+        return StatelessPolicy(self.fn, keys=self.keys())
+
+
+def test_an_evaluation_in_another_thread_records_what_the_main_thread_does() -> None:
+    """An env that rendered holds an OpenGL context EGL refuses to any other thread: an evaluation
+    run in a worker thread after one in the main thread gets envs of its own (it was handed the
+    main thread's idle envs and raised EGL_BAD_ACCESS) and records the same episodes."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    settings = EvalSettings(episodes=2, hole="fixed", seed=2, batch=2, max_steps=3)
+    here = evaluate(_ImageSource(_press_down), settings)
+    with ThreadPoolExecutor(1) as pool:
+        there = pool.submit(evaluate, _ImageSource(_press_down), settings).result()
+    assert strip_timing(there) == strip_timing(here)

@@ -187,6 +187,19 @@ def test_onnx_policy_refuses_bad_observations(loaded: dict, recorded: dict) -> N
         onnx_policy.select_action({"image": obs["image"][:30], "ft": obs["ft"]})
 
 
+def test_both_policies_refuse_an_image_that_is_not_0_to_255_integers(loaded: dict, recorded: dict) -> None:
+    """A float image (scaled to [0, 1], which the uint8 cast turned black) or integers past 255 (which it
+    wrapped) raise in the checkpoint and the exported file alike; a list of ints acts as the uint8 array."""
+    obs = {k: v[0] for k, v in recorded.items()}
+    for policy in loaded["resnet+ft-feat"]:
+        with pytest.raises(ValueError, match="uint8 RGB values 0 to 255.*float64"):
+            policy.select_action({**obs, "image": obs["image"] / 255.0})
+        with pytest.raises(ValueError, match="outside 0 to 255"):
+            policy.select_action({**obs, "image": obs["image"].astype(np.int64) + 256})
+        as_list = {**obs, "image": obs["image"].tolist()}
+        np.testing.assert_array_equal(policy.select_action(as_list), policy.select_action(obs))
+
+
 def test_closed_loop_from_the_file_follows_the_checkpoint(trained: dict) -> None:
     from pih.evaluate import CheckpointSource, EvalSettings, evaluate
     from pih.export import OnnxSource

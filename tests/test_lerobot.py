@@ -509,6 +509,30 @@ def test_import_reads_a_dataset_built_without_pih(foreign: tuple[Path, dict], tm
             assert episode.dones.tolist() == [0] * (LENGTHS[e] - 1) + [1]
 
 
+def test_import_reads_episodes_metadata_spread_over_files_and_chunks(foreign: tuple[Path, dict],
+                                                                    tmp_path: Path) -> None:
+    """LeRobot 0.4 starts a new ``meta/episodes/chunk-*/file-*.parquet`` once one holds its size
+    limit and when it resumes recording (lerobot/datasets/lerobot_dataset.py,
+    ``_save_episode_metadata``), and reads them all (``load_nested_dataset``: every ``*/*.parquet``
+    in path order). Split over three files in two chunks, the same rows import as the one file does."""
+    root = tmp_path / "ds"
+    shutil.copytree(foreign[0], root)
+    rows = _episodes(root)
+    (root / EPISODES).unlink()
+    for (chunk, file), members in {(0, 0): rows[:2], (0, 1): rows[2:3], (1, 0): rows[3:]}.items():
+        path = root / f"meta/episodes/chunk-{chunk:03d}/file-{file:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        placed = [r | {"meta/episodes/chunk_index": chunk, "meta/episodes/file_index": file} for r in members]
+        pq.write_table(pa.Table.from_pylist(placed), path)
+    spread, whole = tmp_path / "spread.hdf5", tmp_path / "whole.hdf5"
+    for data, out in ((root, spread), (foreign[0], whole)):
+        assert main(["import-dataset", "--format", "lerobot", "--data", str(data), "--out", str(out),
+                     "--no-progress"]) == 0
+    with open_demos(spread) as demos:
+        assert [demos.episode(n).num_samples for n in demos.demos] == list(LENGTHS)
+    assert content_hash(spread) == content_hash(whole)
+
+
 # ------------------------------------------------------------------ bad input
 def _edit_info(root: Path, edit) -> None:
     info = _info(root)

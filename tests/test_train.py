@@ -764,3 +764,16 @@ def test_each_training_setting_is_checked_at_its_edge(setting: str, refused: flo
     with pytest.raises(PihError, match=f"invalid training setting: {message}"):
         TrainConfig(**base, **{setting: refused})
     assert getattr(TrainConfig(**base, **{setting: accepted}), setting) == accepted
+
+
+def test_numeric_settings_take_numpy_numbers_and_refuse_other_types() -> None:
+    """A numpy integer (``for seed in np.arange(3)``) becomes a plain int, so the run's JSON can be
+    written (training failed half-way, leaving a run folder behind); a fractional epoch count, a float
+    horizon, a string or a bool is refused before anything is written."""
+    base = dict(data=Path("d.hdf5"), controller="eef", out=Path("run"))
+    cfg = TrainConfig(**base, seed=np.int64(2), epochs=np.int32(3), lr=np.float32(0.5))
+    assert (type(cfg.seed), type(cfg.epochs), type(cfg.lr)) == (int, int, float)
+    assert json.loads(json.dumps(cfg.to_dict()))["seed"] == 2
+    for setting, value in (("epochs", 2.5), ("horizon", 2.0), ("batch_size", "64"), ("seed", True), ("lr", "1e-3")):
+        with pytest.raises(PihError, match=f"invalid training setting: {setting} must be"):
+            TrainConfig(**base, **{setting: value})

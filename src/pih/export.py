@@ -41,7 +41,7 @@ import numpy as np
 
 from pih.errors import PihError
 from pih.policies.chunking import ChunkSpec
-from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec
+from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec, image_array
 
 if TYPE_CHECKING:
     import onnxruntime as ort
@@ -332,7 +332,8 @@ class OnnxPolicy:
 
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
-        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required.
+        uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required; an
+        image that is not integers 0 to 255 raises ``ValueError`` (:func:`~pih.policies.registry.image_array`).
         A chunked head gives chunks (B, H, 3)."""
         self._require(obs)
         arrays = {k: np.asarray(obs[k]) for k in self.keys}
@@ -346,7 +347,7 @@ class OnnxPolicy:
     def _run(self, arrays: dict[str, np.ndarray], batch: int) -> np.ndarray:
         feed = {}
         for key, arr in arrays.items():
-            arr = np.ascontiguousarray(arr, dtype=DTYPES[key])
+            arr = image_array(arr) if key == "image" else np.ascontiguousarray(arr, dtype=DTYPES[key])
             want = (batch, *(self._image_shape if key == "image" else (LOW_DIM_KEYS[key],)))
             if arr.shape != want:
                 raise ValueError(f"observation {key} has shape {arr.shape}, expected {want}")

@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -72,6 +73,11 @@ METRICS_FILE = "metrics.csv"
 PLOT_FILE = "loss_curve.png"
 _RUN_FILES = (CONFIG_FILE, MODEL_FILE, STATE_FILE, SUMMARY_FILE, METRICS_FILE, PLOT_FILE)
 _EVAL_BATCH = 4096
+
+
+_INT_FIELDS = ("horizon", "seed", "epochs", "batch_size", "patience", "hidden", "augment_copies", "augment_pad",
+               "chunk")
+_REAL_FIELDS = ("lr", "lr_min_ratio", "weight_decay", "chunk_decay")
 
 
 @dataclass(frozen=True)
@@ -145,6 +151,7 @@ class TrainConfig:
     """Delete an existing run in ``out`` and start again."""
 
     def __post_init__(self) -> None:
+        self._check_numbers()
         object.__setattr__(self, "data", Path(self.data))
         object.__setattr__(self, "out", Path(self.out))
         for name in ("eef", "encoder_store"):
@@ -170,6 +177,17 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise PihError(f"invalid training setting: {message}")
+
+    def _check_numbers(self) -> None:
+        """Integer fields as ``int`` (a numpy integer converted) and number fields as ``float``; anything
+        else (``epochs=2.5``, a string, a bool) is a :class:`PihError`, before training writes a file."""
+        for name, kind, cast in (*((n, numbers.Integral, int) for n in _INT_FIELDS),
+                                 *((n, numbers.Real, float) for n in _REAL_FIELDS)):
+            value = getattr(self, name)
+            if not isinstance(value, kind) or isinstance(value, bool):
+                what = "an integer" if cast is int else "a number"
+                raise PihError(f"invalid training setting: {name} must be {what}, got {value!r}")
+            object.__setattr__(self, name, cast(value))
 
     def _chunk_checks(self) -> list[tuple[bool, str]]:
         return [

@@ -11,19 +11,25 @@ function of the reset seed alone, as demonstration collection, which runs all of
 episodes in one env, already relies on (``tests/test_evaluate.py`` compares records of fresh and
 reused envs). Only one configuration's envs are kept at a time: taking envs of another
 configuration closes the idle ones first, so the pool holds at most one chunk's worth.
+
+Each thread has its own pool: an env that rendered holds an OpenGL context current in the thread
+that made it, which EGL refuses to make current in any other (``EGL_BAD_ACCESS``), so an env built
+by an evaluation in one thread is never handed to an evaluation in another.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 from typing import TYPE_CHECKING, Any, Callable
 
 if TYPE_CHECKING:
     from pih.envs.peg_in_hole import EnvConfig
 
 
-class EnvPool:
-    """Idle envs of one configuration, handed out by :meth:`take` and handed back by :meth:`give`."""
+class EnvPool(threading.local):
+    """Idle envs of one configuration, handed out by :meth:`take` and handed back by :meth:`give`;
+    per thread (a ``threading.local``: each thread sees only the envs it built)."""
 
     def __init__(self) -> None:
         self._key: str | None = None
@@ -64,4 +70,4 @@ class EnvPool:
 
 
 PROCESS_POOL = EnvPool()
-"""This process's pool (evaluation's chunks take from it)."""
+"""This process's pool, one per thread (evaluation's chunks take from it)."""

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from pih.errors import PihError
 
 FEATURE_DIM = 512
@@ -20,6 +22,18 @@ LOW_DIM_KEYS: dict[str, int] = {"ee": 3, "ft": 6}
 ACTION_DIM = 3
 FEATURE_WIDTH = 60
 """Output (and hidden) width of the feature MLP of the ``-feat`` controllers (the paper's 60)."""
+
+
+def image_array(image: object) -> np.ndarray:
+    """A policy's ``image`` input as a C-contiguous uint8 array (RGB, 0 to 255, what the env gives).
+    Integers in 0 to 255 of another dtype (a list) are converted; anything else raises
+    ``ValueError``: a float image would be truncated, one scaled to [0, 1] to a black frame."""
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8 and not (arr.dtype.kind in "iu" and (arr.size == 0 or 0 <= arr.min() <= arr.max() <= 255)):
+        raise ValueError(f"observation image must be uint8 RGB values 0 to 255, as the env gives it, got {arr.dtype}"
+                         + (" values outside 0 to 255" if arr.dtype.kind in "iu" else
+                            " (a float image would be truncated, one in [0, 1] to black)"))
+    return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
 @dataclass(frozen=True)
