@@ -310,6 +310,21 @@ def test_executed_actions_without_noise_settings_are_kept(demos: Path, tmp_path:
     assert content_hash(back) == content_hash(src)
 
 
+def test_the_imported_episode_count_is_the_datasets_own(exported: Path, tmp_path: Path) -> None:
+    """The root attribute ``episodes`` counts the episodes the import wrote, not the count pih's
+    export recorded in info.json (LeRobot appends episodes to a dataset and keeps that block)."""
+    ds = tmp_path / "ds"
+    shutil.copytree(exported, ds)
+    info = _info(ds)
+    recorded = info["pih"]["source"]["attrs"]["episodes"]
+    info["pih"]["source"]["attrs"]["episodes"] = recorded + 5
+    (ds / "meta" / "info.json").write_text(json.dumps(info))
+    back = tmp_path / "back.hdf5"
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(ds), "--out", str(back), "--no-progress"]) == 0
+    with open_demos(back) as d:
+        assert d.attrs["episodes"] == len(d.demos) == recorded
+
+
 def test_episodes_spread_over_files_and_chunks_round_trip(demos: Path, tmp_path: Path) -> None:
     """With tiny file limits every episode gets a file of its own, four files to a chunk."""
     from pih.data.lerobot.reader import import_lerobot

@@ -406,6 +406,7 @@ def _root_attrs(source: LeRobotSource, seed: int) -> dict[str, Any]:
         attrs = {k: json.dumps(v) if k in ("env_config", "expert_config", "phase_names", "noise") and v is not None
                  else v
                  for k, v in given.items()}
+        attrs["episodes"] = len(source.episodes)  # LeRobot may have appended episodes since pih wrote it
     else:
         attrs = root_attrs(seed, len(source.episodes), "unknown", _env_config(source.image_size), {})
     origin = {"format": "lerobot", "codebase_version": source.info["codebase_version"],
