@@ -141,6 +141,18 @@ def test_resume_of_a_finished_file_changes_nothing(reference: Path) -> None:
     assert snapshot(reference.parent) == before
 
 
+def test_numpy_integers_are_the_same_settings(reference: Path) -> None:
+    """``collect(out, np.int64(n), seed=np.int64(s))`` (counts from a numpy loop) is the collection
+    of the plain ints: the finished file's resume accepts them as its own settings, nothing changes."""
+    import numpy as np
+
+    before = snapshot(reference.parent)
+    summary = collect(reference, np.int64(EPISODES), seed=np.int32(3), workers=np.int64(1), resume=True,
+                      progress=False)
+    assert summary.collected == 0 and summary.episodes == EPISODES
+    assert snapshot(reference.parent) == before
+
+
 def test_existing_output_is_refused_without_resume_or_force(reference: Path) -> None:
     before = snapshot(reference.parent)
     with pytest.raises(PihError, match="already exists.*--force"):

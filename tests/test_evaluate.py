@@ -577,3 +577,16 @@ def test_an_evaluation_in_another_thread_records_what_the_main_thread_does() -> 
     with ThreadPoolExecutor(1) as pool:
         there = pool.submit(evaluate, _ImageSource(_press_down), settings).result()
     assert strip_timing(there) == strip_timing(here)
+
+
+def test_settings_take_numpy_integers_and_refuse_other_types() -> None:
+    """A numpy integer (``for seed in np.arange(3)``) becomes a plain int, so the record's JSON can be
+    written; a fractional episode count, a string or a bool is refused at once, not deep in the loop."""
+    from pih.errors import PihError
+
+    s = EvalSettings(episodes=np.int64(3), seed=np.int32(2), batch=np.int64(2), max_steps=np.int16(5))
+    assert [type(v) for v in (s.episodes, s.seed, s.batch, s.max_steps)] == [int] * 4
+    assert json.loads(json.dumps(s.to_dict()))["seed"] == 2
+    for name, value in (("episodes", 2.5), ("seed", "1"), ("batch", True), ("max_steps", 3.0)):
+        with pytest.raises(PihError, match=f"invalid eval setting: {name} must be an integer"):
+            EvalSettings(**{name: value})

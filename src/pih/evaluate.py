@@ -28,6 +28,7 @@ The record (``docs/ARCHITECTURE.md``, "Evaluation record") is a JSON-able dict; 
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -88,6 +89,13 @@ class EvalSettings:
     """Per-step traces in the record (:data:`TRACE_MODES`); they never change the outcomes."""
 
     def __post_init__(self) -> None:
+        for name in ("episodes", "seed", "batch", "max_steps"):  # numpy integers as plain ones (the record is JSON)
+            value = getattr(self, name)
+            if value is None and name == "max_steps":
+                continue
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+                raise PihError(f"invalid eval setting: {name} must be an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if self.trace not in TRACE_MODES:
             raise PihError(f"invalid eval setting: trace {self.trace!r}; use one of {', '.join(TRACE_MODES)}")
         if self.episodes < 1:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import numbers
 import os
 import sys
 import time
@@ -117,6 +118,7 @@ def collect(
     env_config = env_config or EnvConfig()
     expert_config = expert_config or ExpertConfig()
     workers = _check_settings(episodes, seed, hole, workers, resume, force, env_config)
+    episodes, seed = int(episodes), int(seed)  # a numpy integer as a plain one: the manifest is JSON
     noise_dict = noise.to_dict() if noise is not None and noise.active else None
     manifest = make_manifest({"episodes": episodes, "seed": seed, "hole": hole, "env_config": env_config.to_dict(),
                               "expert_config": dataclasses.asdict(expert_config), "noise": noise_dict})
@@ -158,7 +160,8 @@ def _check_settings(episodes: Any, seed: Any, hole: Any, workers: Any, resume: b
 
 
 def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
+    """An integer (numpy's too), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 # ------------------------------------------------------ existing outputs
