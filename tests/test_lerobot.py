@@ -27,7 +27,7 @@ import pytest
 
 from pih.cli import main
 from pih.data.hdf5 import content_hash, open_demos
-from pih.data.schema import SPLITS
+from pih.data.schema import SPLITS, demo_index
 from pih.data.splits import split_demos
 
 FPS = 20
@@ -654,6 +654,10 @@ DISAGREE = {
     "repeated demo": (lambda r: _rewrite(r / EPISODES, _set("pih/demo", "demo_0")),
                       "bad or repeated pih/demo 'demo_0'"),
     "split": (lambda r: _rewrite(r / EPISODES, _set("split", "holdout")), "has split 'holdout'"),
+    "full in no split": (lambda r: _rewrite(r / EPISODES, _set("split", lambda row: None if row["episode_index"]
+                                                                  in (1, 3) else "train")),
+                         "full episode 1 and 1 more in no split (added after pih exported it?) would never be "
+                         "trained on; pass --resplit"),
     "outcome": (lambda r: _rewrite(r / EPISODES, _set("outcome", "crashed")), "has outcome 'crashed'"),
     "phase": (lambda r: _with_phase(r, 3), "has a phase outside 0..2"),
     "row width": (lambda r: _rewrite(r / "data/chunk-000/file-000.parquet",
@@ -682,6 +686,27 @@ def test_a_dataset_whose_files_disagree_is_one_line_and_exit_status_2(case: str,
     assert status == 2
     assert len(err.splitlines()) == 1 and err.startswith("pih import-dataset: error: ") and message in err, err
     assert not out.exists() and (not out.parent.exists() or not any(out.parent.iterdir()))
+
+
+def test_resplit_draws_the_split_of_every_full_episode(foreign: tuple[Path, dict], tmp_path: Path) -> None:
+    """--resplit ignores a split column that leaves full episodes out and draws pih's 60/20/20 of
+    all the full episodes with --seed: each full episode lands in exactly one mask, as in a file
+    imported without the column."""
+    root = tmp_path / "ds"
+    shutil.copytree(foreign[0], root)
+    _rewrite(root / EPISODES, _set("split", lambda row: None if row["episode_index"] == 1 else "valid"))
+    out, bare = tmp_path / "resplit.hdf5", tmp_path / "bare"
+    assert main(["import-dataset", "--data", str(root), "--out", str(out), "--resplit", "--seed", "4",
+                 "--no-progress"]) == 0
+    shutil.copytree(root, bare)
+    _rewrite(bare / EPISODES, lambda rows: [r.pop("split") for r in rows])
+    assert main(["import-dataset", "--data", str(bare), "--out", str(tmp_path / "bare.hdf5"), "--seed", "4",
+                 "--no-progress"]) == 0
+    with open_demos(out) as d, open_demos(tmp_path / "bare.hdf5") as b:
+        full = [n for n in d.demos if d.outcome(n) == "full"]
+        masks = [d.split(s) for s in SPLITS]
+        assert sorted(sum(masks, []), key=demo_index) == full and len(full) > 1
+        assert masks == [b.split(s) for s in SPLITS]
 
 
 # ------------------------------------------------------------------ per-episode statistics and column types

@@ -26,7 +26,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--out", type=Path, required=True, help="demonstration file to create (must not exist)")
     p.add_argument("--image-key", default=IMAGE, help=f"video feature read as the wrist image (default {IMAGE})")
     p.add_argument("--seed", type=int, default=0,
-                   help="seed of the 60/20/20 split where the dataset has no split column (default 0)")
+                   help="seed of the 60/20/20 split where the dataset has no split column or --resplit "
+                        "ignores it (default 0)")
+    p.add_argument("--resplit", action="store_true",
+                   help="ignore the dataset's split column and draw pih's 60/20/20 split of the full episodes "
+                        "(needed when episodes were added after the export and have no split)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
@@ -37,6 +41,6 @@ def run(args: argparse.Namespace) -> int:
     from pih.data.lerobot.reader import import_lerobot
 
     summary = import_lerobot(args.data, args.out, image_key=args.image_key, seed=args.seed,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, resplit=args.resplit)
     print(summary.line())
     return 0

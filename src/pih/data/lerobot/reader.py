@@ -355,11 +355,14 @@ def _split(source: LeRobotSource, row: dict[str, Any]) -> str | None:
 
 # ------------------------------------------------------------------ importing
 def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, seed: int = 0,
-                   progress: bool = True) -> ImportSummary:
+                   progress: bool = True, resplit: bool = False) -> ImportSummary:
     """Write the LeRobotDataset folder ``data`` as the new pih demonstration file ``out``.
 
-    ``seed``: the split seed where the dataset has no ``split`` column (and the file's ``seed``
-    attribute where it has no pih attributes). ``out`` must not exist, and is never replaced.
+    ``seed``: the split seed where the dataset has no ``split`` column or ``resplit`` ignores it
+    (and the file's ``seed`` attribute where it has no pih attributes). A ``split`` column that
+    leaves a full episode in no split (one LeRobot appended after pih exported the dataset) is a
+    :class:`PihError`: it would never be trained on; ``resplit`` draws pih's 60/20/20 split of the
+    full episodes instead. ``out`` must not exist, and is never replaced.
     """
     from tqdm import tqdm
 
@@ -372,7 +375,9 @@ def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, 
     source = open_lerobot(data, image_key)
     remove_stale(out)  # what a killed import left beside it: this one starts over
     attrs = _root_attrs(source, seed)
-    use_splits = L.SPLIT_COLUMN in source.columns
+    use_splits = L.SPLIT_COLUMN in source.columns and not resplit
+    if use_splits:
+        _check_every_full_episode_has_a_split(source)
     masks: dict[str, list[str]] = {s: [] for s in SPLITS}
     frames = 0
 
@@ -394,6 +399,18 @@ def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, 
     return ImportSummary(out=out, episodes=len(outcomes), frames=frames,
                          outcomes={k: v for k, v in counts.items() if v}, splits=splits, bytes=out.stat().st_size,
                          seconds=time.perf_counter() - start)
+
+
+def _check_every_full_episode_has_a_split(source: LeRobotSource) -> None:
+    """:class:`PihError` when a full episode has no ``split`` (pih's masks hold every full demo, so
+    only an episode added without pih's columns has none; it would be in no mask)."""
+    orphans = [int(row["episode_index"]) for row in source.episodes
+               if row.get(L.SPLIT_COLUMN) is None and (row.get(L.OUTCOME_COLUMN) or "full") == "full"]
+    if orphans:
+        more = f" and {len(orphans) - 1} more" if len(orphans) > 1 else ""
+        raise PihError(f"LeRobot dataset {source.root}: full episode {orphans[0]}{more} in no {L.SPLIT_COLUMN} "
+                       "(added after pih exported it?) would never be trained on; pass --resplit to draw a new "
+                       "60/20/20 split of the full episodes with --seed")
 
 
 def _root_attrs(source: LeRobotSource, seed: int) -> dict[str, Any]:
