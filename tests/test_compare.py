@@ -210,12 +210,16 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
 
 
 # ------------------------------------------------------------------ evaluation records
-def _eval_file(path: Path, outcomes: list[str], reset_seeds: list[int] | None = None, policy: str = "resnet+ft-feat") -> str:
-    """A `pih eval --json` record at ``path`` whose episodes end in ``outcomes`` (one per episode)."""
+def _eval_file(path: Path, outcomes: list[str], reset_seeds: list[int] | None = None, policy: str = "resnet+ft-feat",
+               holes: list[list[float]] | None = None) -> str:
+    """A `pih eval --json` record at ``path`` whose episodes end in ``outcomes`` (one per episode),
+    with each episode's ``hole_position`` (m) when ``holes`` is given."""
     seeds = RESET_SEEDS if reset_seeds is None else reset_seeds
+    episodes = [{"episode": i, "seed": seeds[i], "outcome": o} for i, o in enumerate(outcomes)]
+    for e, hole in zip(episodes, holes or []):
+        e["hole_position"] = hole
     path.write_text(json.dumps({"format": "pih-eval", "format_version": 1, "policy": policy, "settings": {"seed": 1},
-                                "episodes": [{"episode": i, "seed": seeds[i], "outcome": o}
-                                             for i, o in enumerate(outcomes)]}))
+                                "episodes": episodes}))
     return str(path)
 
 
@@ -294,3 +298,19 @@ def test_unpaired_or_foreign_evaluation_records_are_one_line_and_exit_2(tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and message in err[0], err
     assert out.read_text() == "an earlier comparison"
+
+
+def test_records_with_the_hole_elsewhere_are_not_paired(tmp_path: Path, capsys) -> None:
+    """One evaluation seed under --hole fixed and --hole random gives the same reset seeds and the same
+    start relative to the hole, but not the same hole: such records are refused (one line, exit 2),
+    naming the episode; the same holes pair."""
+    fixed = [[0.4, 0.0, 0.03]] * EPISODES
+    moved = [[0.4 + 0.01 * i, -0.02 * i, 0.03] for i in range(EPISODES)]
+    a = _eval_file(tmp_path / "fixed.json", ["full"] * EPISODES, holes=fixed)
+    b = _eval_file(tmp_path / "random.json", ["touch"] * EPISODES, holes=moved)
+    assert main(["compare", a, b]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "episode 1 has its hole elsewhere" in err[0] and "the same --hole" in err[0], err
+    same = _eval_file(tmp_path / "random2.json", ["full"] * EPISODES, holes=moved)
+    assert main(["compare", b, same]) == 0
+    assert "B - A +100.0 points" in capsys.readouterr().out

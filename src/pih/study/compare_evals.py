@@ -8,9 +8,11 @@ same order on both sides): the two-stage bootstrap of :mod:`pih.study.stats` the
 seeds and, within them, the initial conditions, as the study's questions do.
 
 The pairing is checked, not assumed: each record pair must hold the same episodes from the same
-reset seeds, else :class:`PihError` names the first that differs. Besides full insertion, the
-other outcome classes of both sides are reported (a reduced-precision policy that fails differently,
-by force aborts rather than timeouts, is worth seeing).
+reset seeds and with the hole at the same place (one seed under ``--hole fixed`` and ``random``
+gives the same start relative to the hole, not the same hole), else :class:`PihError` names the
+first that differs. Besides full insertion, the other outcome classes of both sides are reported
+(a reduced-precision policy that fails differently, by force aborts rather than timeouts, is worth
+seeing).
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ class EvalRecord:
     path: Path
     policy: str
     episodes: list[dict]
-    """Episodes in index order: ``episode``, reset ``seed``, ``outcome``."""
+    """Episodes in index order: ``episode``, reset ``seed``, ``outcome``, ``hole`` (the recorded
+    hole position, m; None in a record without one)."""
 
 
 @dataclass(frozen=True)
@@ -72,8 +75,8 @@ def eval_record(doc: Any, path: Path) -> EvalRecord:
     if not isinstance(doc, dict) or doc.get("format") != EVAL_FORMAT or not isinstance(doc.get("episodes"), list):
         raise PihError(f"{path} is not a `pih eval --json` record (format {EVAL_FORMAT!r} with episodes)")
     try:
-        episodes = sorted(({"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"])}
-                           for e in doc["episodes"]), key=lambda e: e["episode"])
+        episodes = sorted(({"episode": int(e["episode"]), "seed": e.get("seed"), "outcome": str(e["outcome"]),
+                            "hole": e.get("hole_position")} for e in doc["episodes"]), key=lambda e: e["episode"])
     except (KeyError, TypeError, ValueError) as exc:
         raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
     if not episodes:
@@ -100,6 +103,28 @@ def _check_pairs(a: Sequence[EvalRecord], b: Sequence[EvalRecord]) -> None:
             if (ea["episode"], ea["seed"]) != (eb["episode"], eb["seed"]):
                 raise PihError(f"{ra.path} and {rb.path}: episode {ea['episode']} starts from another initial "
                                "condition; evaluate both with the same --seed")
+            if _other_hole(ea["hole"], eb["hole"]):
+                raise PihError(f"{ra.path} and {rb.path}: episode {ea['episode']} has its hole elsewhere "
+                               f"({_mm(ea['hole'])} against {_mm(eb['hole'])} mm); evaluate both with the same --hole")
+
+
+def _other_hole(a: Any, b: Any) -> bool:
+    """Whether two episodes' recorded hole positions (m) differ by more than a micrometre (records
+    without one are not checked)."""
+    if a is None or b is None:
+        return False
+    try:
+        xa, xb = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    except (TypeError, ValueError):
+        return a != b
+    return xa.shape != xb.shape or not np.allclose(xa, xb, rtol=0.0, atol=1e-6)
+
+
+def _mm(xyz: Any) -> str:
+    try:
+        return "(" + ", ".join(f"{1000 * float(v):.1f}" for v in xyz) + ")"
+    except (TypeError, ValueError):
+        return repr(xyz)
 
 
 def _outcome_percent(records: Sequence[EvalRecord]) -> dict[str, float]:
