@@ -590,3 +590,55 @@ def test_settings_take_numpy_integers_and_refuse_other_types() -> None:
     for name, value in (("episodes", 2.5), ("seed", "1"), ("batch", True), ("max_steps", 3.0)):
         with pytest.raises(PihError, match=f"invalid eval setting: {name} must be an integer"):
             EvalSettings(**{name: value})
+
+
+# ------------------------------------------------------------------ worker processes
+_LONG_EVALUATION = """
+from pih.evaluate import EvalSettings, ExpertSource, evaluate
+evaluate(ExpertSource(), EvalSettings(episodes=400, hole="fixed", seed=0, batch=2, max_steps=150), workers=2)
+"""
+
+
+def _children(pid: int) -> list[int]:
+    """Pids whose parent is ``pid`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+        except (OSError, IndexError, ValueError):
+            pass
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_evaluation_workers_exit_when_the_evaluating_process_is_killed() -> None:
+    """A ``pih eval --workers 2`` killed by SIGTERM leaves no worker behind: its workers (about
+    1 GB each with a checkpoint loaded) waited on their queue forever as orphans."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", _LONG_EVALUATION], env=os.environ.copy())
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2 and time.monotonic() < deadline and parent.poll() is None:
+            time.sleep(0.2)
+            workers = [p for p in _children(parent.pid)
+                       if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(workers) == 2, "the evaluation started its two workers"
+        time.sleep(1.0)  # past the workers' initialiser
+        parent.send_signal(signal.SIGTERM)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while (alive := [p for p in workers if Path(f"/proc/{p}").exists()]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not alive, "the workers outlived the killed evaluation"
+    finally:
+        parent.kill()
+        for pid in workers:
+            if Path(f"/proc/{pid}").exists():
+                os.kill(pid, signal.SIGKILL)

@@ -186,10 +186,11 @@ def _episode(slot: _Rollout) -> Episode:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(run_dir: Path) -> None:
+def _init_worker(run_dir: Path, parent: int) -> None:
     from pih.evaluate import CheckpointSource
-    from pih.threads import SMALL_NETWORK_THREADS, limit_threads
+    from pih.threads import SMALL_NETWORK_THREADS, exit_with_parent, limit_threads
 
+    exit_with_parent(parent)
     limit_threads(SMALL_NETWORK_THREADS)
     source = CheckpointSource(Path(run_dir))
     _WORKER["policy"], _WORKER["env"] = source.load(), source.env_config()
@@ -217,7 +218,7 @@ def rollouts(run_dir: Path, round_: int, cfg: DaggerConfig, workers: int,
         return out
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=max(1, min(workers, len(parts))), mp_context=ctx,
-                             initializer=_init_worker, initargs=(Path(run_dir),)) as pool:
+                             initializer=_init_worker, initargs=(Path(run_dir), os.getpid())) as pool:
         futures = [pool.submit(_worker_chunk, p, round_, cfg) for p in parts]
         for future in as_completed(futures):
             tick(len(future.result()))

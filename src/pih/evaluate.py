@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -42,7 +43,9 @@ import numpy as np
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.pool import PROCESS_POOL
 from pih.errors import PihError
-from pih.threads import SMALL_NETWORK_THREADS, limit_threads, thread_limit  # noqa: F401  (limit_threads: re-exported)
+from pih.threads import (  # noqa: F401  (limit_threads: re-exported)
+    SMALL_NETWORK_THREADS, exit_with_parent, limit_threads, thread_limit,
+)
 
 if TYPE_CHECKING:
     from pih.envs.peg_in_hole import EnvConfig
@@ -652,7 +655,8 @@ _WORKER: dict[str, Any] = {}
 """The policy loaded in a worker process (set by :func:`_init_worker`, in workers only)."""
 
 
-def _init_worker(source: PolicySource) -> None:
+def _init_worker(source: PolicySource, parent: int) -> None:
+    exit_with_parent(parent)
     limit_threads(SMALL_NETWORK_THREADS)
     try:
         _WORKER["policy"] = source.load()
@@ -672,7 +676,7 @@ def _spawn_pool(workers: int, source: PolicySource) -> ProcessPoolExecutor:
     import multiprocessing as mp
 
     return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker, initargs=(source,))
+                               initializer=_init_worker, initargs=(source, os.getpid()))
 
 
 def _run_in_process(source: PolicySource, env_config: EnvConfig, settings: EvalSettings,

@@ -87,6 +87,22 @@ def limit_threads(n: int) -> None:
         sys.modules["torch"].set_num_threads(n)
 
 
+def exit_with_parent(parent: int) -> None:
+    """In a worker process: ask Linux to SIGKILL it when its parent dies (``PR_SET_PDEATHSIG``;
+    no-op elsewhere), and exit now if ``parent`` (the pid that started it) is already gone. A
+    pool's idle worker otherwise waits on its queue forever once a signal killed the parent."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+        except OSError:
+            pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 @contextlib.contextmanager
 def environment(values: dict[str, str]) -> Iterator[None]:
     """Set environment variables for the block (and the processes it starts), then put each back

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import signal
-import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import Any, Callable, Protocol
 
 from pih.errors import PihError
 from pih.study.tasks import Plan, TaskRun, execute, task_run
-from pih.threads import SMALL_NETWORK_THREADS, limit_threads, task_cores
+from pih.threads import SMALL_NETWORK_THREADS, exit_with_parent, limit_threads, task_cores
 
 EXECUTORS = ("local", "ray")
 
@@ -120,22 +119,8 @@ def _named(name: str, error: BaseException) -> BaseException:
 
 
 # ---------------------------------------------------------------------------------------- local
-def _set_pdeathsig() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no-op elsewhere)."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-    except OSError:
-        pass
-
-
 def _init_local_worker(parent: int) -> None:
-    _set_pdeathsig()
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(1)
+    exit_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     limit_threads(SMALL_NETWORK_THREADS)
 
