@@ -278,3 +278,27 @@ def test_the_arm6_condition_set_only_changes_the_robot() -> None:
     cfg = env_config_for("arm6")
     assert cfg.scene == ARM and cfg.ft_realism is None and not cfg.domain_randomization
     assert env_config_for("ideal", cfg) == EnvConfig()
+
+
+def test_a_tilt_drawn_on_the_arm_leans_the_peg_and_keeps_the_hand_level() -> None:
+    """Under ``real`` (the arm with a tilt drawn per episode) the peg's axis leans by the drawn
+    angle towards the drawn azimuth while the hand and its F/T site stay parallel to the base frame:
+    at reset and, within 1e-4 rad, once the arm has moved 3 mm and come to rest (the IK holds the hand
+    straight down, not the tilted peg: holding the peg turned the hand by the tilt instead)."""
+    env = PegInHoleEnv(EnvConfig(observe_image=False, scene=ARM, tilt_max_deg=2.0))
+    peg, hand = env.model.body(NAMES.peg_body).id, env.model.body(NAMES.hand_body).id
+    site = env.model.site(NAMES.ft_site).id
+    try:
+        for seed in range(3):
+            env.reset(seed=seed, options={"hole": "random"})
+            angle, azimuth = (math.radians(v) for v in env.peg_tilt)
+            assert math.degrees(angle) > 0.25  # far beyond the tolerance
+            want = [math.sin(angle) * math.cos(azimuth), math.sin(angle) * math.sin(azimuth), math.cos(angle)]
+            for atol, moves in ((1e-8, 0), (1e-4, 3)):
+                for t in range(moves + 10 * bool(moves)):
+                    env.step(np.array([0.001, -0.001, -0.001]) if t < moves else np.zeros(3))
+                np.testing.assert_allclose(env.data.xmat[peg].reshape(3, 3)[:, 2], want, atol=atol)
+                np.testing.assert_allclose(env.data.xmat[hand], np.eye(3).ravel(), atol=atol)
+                np.testing.assert_allclose(env.data.site_xmat[site], np.eye(3).ravel(), atol=atol)
+    finally:
+        env.close()

@@ -205,3 +205,17 @@ def test_check_env_passes_under_the_real_conditions() -> None:
             check_env(env.unwrapped)  # includes: the same reset seed gives the same observation
     finally:
         env.close()
+
+
+def test_pixel_noise_has_the_episode_s_drawn_std(envs: dict[str, PegInHoleEnv]) -> None:
+    """Two exposures of one state differ by the pixel noise alone: over the unsaturated pixels
+    var(a - b) / 2 is the episode's ``noise_std`` squared plus the rounding's 1/12 (about 8000
+    pixels a frame: the std within 2 %; 5 % allowed), so the noise is what the episode drew."""
+    env = envs["on"]
+    for seed in range(4):
+        env.reset(seed=seed)
+        clean = env._wrist.render(env.data).astype(np.float32) * env._randomizer.gains.astype(np.float32)
+        a, b = (env._observation()["image"].astype(float) for _ in range(2))
+        unsaturated = (clean > 20) & (clean < 235)
+        measured = math.sqrt((a - b)[unsaturated].var() / 2 - 1 / 12)
+        assert measured == pytest.approx(env._randomizer.noise_std, rel=0.05)

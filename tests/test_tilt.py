@@ -321,3 +321,22 @@ def test_force_and_torque_grow_with_tilt_and_offset_and_compliance_lowers_them(g
     assert touching.sum() >= 8
     assert np.all(compliant[:, :, 0][touching] < rigid[:, :, 0][touching] / 3)
     assert np.all(compliant[:, :, 1][touching] < rigid[:, :, 1][touching] / 3)
+
+
+def test_angular_grip_stiffness_is_the_set_torque_per_radian() -> None:
+    """In free air, a torque tau about x on the peg turns the grip hinge by tau / (k + m g L / 2)
+    (the spring plus the hanging peg's gravity, by hand), and the sensor reads the spring's torque
+    -k theta: the compliance is the configured N*m/rad."""
+    k = 5.0
+    cfg = SceneConfig(grip_angular_stiffness=k)
+    model = build_model(cfg)
+    data = mujoco.MjData(model)
+    servo, sensor = CartesianServo(model, cfg), ForceTorqueSensor(model)
+    servo.reset(data, np.array([0.40, 0.0, 0.08]))
+    hinge = model.jnt_qposadr[model.joint(NAMES.grip_joints[2]).id]
+    for tau in (0.02, 0.1):
+        data.xfrc_applied[model.body(NAMES.peg_body).id] = [0.0, 0.0, 0.0, tau, 0.0, 0.0]
+        mujoco.mj_step(model, data, nstep=2000)
+        theta = data.qpos[hinge]
+        assert theta == pytest.approx(tau / (k + cfg.peg_mass * GRAVITY * cfg.peg_length / 2), rel=1e-4)
+        assert sensor.true_wrench(data)[3] == pytest.approx(-k * theta, rel=1e-4)

@@ -47,6 +47,7 @@ class ArmServo:
         self._dadr = np.array([model.jnt_dofadr[model.joint(j).id] for j in JOINTS])
         self._act = np.array([model.actuator(a).id for a in ACTUATORS])
         self._site = model.site(NAMES.tip_site).id
+        self._hand = model.body(NAMES.hand_body).id
         self._peg = model.body(NAMES.peg_body).id
         self._box = cfg.setpoint_box()
         self._reach = cfg.reach()
@@ -125,9 +126,10 @@ class ArmServo:
         s = self._scratch
         mujoco.mj_kinematics(self._model, s)
         out[:3] = target - s.site_xpos[self._site]
-        mujoco.mju_mat2Quat(self._quat, s.site_xmat[self._site])
+        hand = s.xmat[self._hand]  # the hand's, not the tip site's: a tilted peg must not turn the hand back
+        mujoco.mju_mat2Quat(self._quat, hand)
         mujoco.mju_subQuat(self._rot, np.array([1.0, 0.0, 0.0, 0.0]), self._quat)  # in the hand frame
-        out[3:] = s.site_xmat[self._site].reshape(3, 3) @ self._rot
+        out[3:] = hand.reshape(3, 3) @ self._rot
 
     def _peg_feedforward(self) -> np.ndarray:
         """(6,) joint torques, N*m, that carry the peg's weight at the scratch configuration."""
