@@ -266,9 +266,10 @@ def test_the_default_leaves_runs_as_they_were(real_demos: Path, tmp_path: Path,
     config = json.loads((default / "config.json").read_text())
     assert list(config["train_config"]) == TRAIN_CONFIG_KEYS and "augmentation" not in config
     assert "augmentation" not in json.loads((default / "summary.json").read_text())
-    image_less = train(TrainConfig(data=real_demos, controller="eef", out=tmp_path / "c", augment="shift", **FAST),
-                       progress=False)
-    assert "augment" not in json.loads((image_less / "config.json").read_text())["train_config"]
+    with pytest.raises(PihError, match="augment shift acts on the image, and eef reads none"):
+        train(TrainConfig(data=real_demos, controller="eef", out=tmp_path / "c", augment="shift", **FAST),
+              progress=False)
+    assert not (tmp_path / "c").exists(), "the refused image-less run writes nothing"
 
 
 @pytest.mark.parametrize("setting, message", [
