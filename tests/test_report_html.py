@@ -277,6 +277,8 @@ def test_the_page_in_headless_chromium(study, chromium: str, tmp_path: Path) -> 
         player = "document.querySelector('figure.player')"
         assert browser.evaluate(f"{player}.dataset.frame") == "0"
         browser.evaluate(f"{player}.querySelector('button.play').click()")
+        # the button's accessible name follows what it does (a screen reader said "play" while it paused)
+        assert browser.evaluate(f"{player}.querySelector('button.play').getAttribute('aria-label')") == "pause"
         browser.evaluate("new Promise(r => setTimeout(r, 700))")
         assert int(browser.evaluate(f"{player}.dataset.frame")) > 0
         state = browser.evaluate(f"""(() => {{ const p = {player}, r = p.querySelector('input[type=range]');
@@ -291,6 +293,7 @@ def test_the_page_in_headless_chromium(study, chromium: str, tmp_path: Path) -> 
         assert frame == last and position == f"{-last * w}px 0px"
         assert cursor == pytest.approx(x0 + step * sx, abs=0.01) and cursor > x0
         assert label.startswith(f"step {step} / ") and "play" in button  # the scrubber paused it
+        assert browser.evaluate(f"{player}.querySelector('button.play').getAttribute('aria-label')") == "play"
 
         problems, urls = browser.problems(), browser.requested_urls()
     assert problems == [], problems
@@ -305,6 +308,44 @@ def test_the_page_in_headless_chromium(study, chromium: str, tmp_path: Path) -> 
     assert image.std() > 20 and len(colours) > 200 and (image.min(axis=-1) < 100).mean() > 0.01
     ARTIFACTS.mkdir(exist_ok=True)
     shutil.copyfile(shot, ARTIFACTS / "report_html.png")
+
+
+TEXT_COLUMNS = {"table2": ("Model", "Goal indep.", "Hole", "Played back"),
+                "answers": ("Question", "Scope", "Comparison (a vs b)", "Claim"),
+                "pooled": ("Question", "Group", "Networks")}
+
+
+def test_a_click_sorts_text_columns_and_the_outcome_column_too(study, chromium: str) -> None:
+    """A text column sorts by its text (case-blind, both ways, blanks last, ties keep their order) and
+    "Ours p / t / fa / nc %" by its percentages in order: a header click used to show its arrow and
+    leave these columns' rows where they were."""
+    def sort_key(texts: list[str], reverse: bool) -> list[str]:
+        filled = sorted((t for t in texts if t), key=str.lower, reverse=reverse)
+        return filled + [t for t in texts if not t]
+
+    checked = 0
+    with Browser(chromium) as browser:
+        browser.load(_url(study["page"]))
+        for table, names in TEXT_COLUMNS.items():
+            if not browser.evaluate(f"document.getElementById('{table}') !== null"):
+                continue
+            header = browser.evaluate(f"[...document.querySelectorAll('#{table} thead th')].map(h => h.textContent)")
+            for name in names:
+                col = header.index(name)
+                texts = _column(browser, table, col)
+                _click_header(browser, table, col)
+                ascending = _column(browser, table, col)
+                assert ascending == sort_key(texts, False), (table, name)
+                _click_header(browser, table, col)
+                assert _column(browser, table, col) == sort_key(ascending, True), (table, name)
+                checked += len(set(texts)) > 1
+        header_t2 = browser.evaluate("[...document.querySelectorAll('#table2 thead th')].map(h => h.textContent)")
+        col = header_t2.index("Ours p / t / fa / nc %")
+        _click_header(browser, "table2", col)
+        outcomes = [[int(x) for x in t.split(" / ")] for t in _column(browser, "table2", col)]
+        assert outcomes == sorted(outcomes) and len(set(map(tuple, outcomes))) > 1, outcomes
+        assert browser.problems() == []
+    assert checked >= 6  # columns whose rows differ, so that their order is a real check
 
 
 def test_the_browser_check_catches_a_broken_page(chromium: str, tmp_path: Path) -> None:

@@ -83,7 +83,8 @@ def data_uri(payload: bytes, mime: str) -> str:
 
 # ---------------------------------------------------------------------------------------- cells
 def _cell(text: Any, sort: float | int | str | None = None, cls: str = "", raw: bool = False) -> str:
-    """A ``<td>``; ``sort`` is the value the column sorts by (blank cells sort last)."""
+    """A ``<td>``; ``sort`` is the value the column sorts by (blank cells sort last; a cell without one
+    is blank to sorting, so a text column passes its text)."""
     value = "" if sort is None or (isinstance(sort, float) and not math.isfinite(sort)) else sort
     attrs = f' data-v="{esc(value)}"' if value != "" else ""
     cls = cls or ("num" if isinstance(sort, (int, float)) and not isinstance(sort, bool) else "")
@@ -153,10 +154,11 @@ def table2_row(index: int, row: Row, clips: RowClips | None) -> str:
         random_cell = _cell("= protocol" if row.goal_independent else "")
     loss = sum(row.test_loss_1step) / len(row.test_loss_1step) if row.test_loss_1step else None
     played = _played(row.network_id, clips)
+    model = row.description if not row.note else f"{row.description} ({row.note})"
+    outcomes = [p.percent(o) for o in OUTCOMES if o != "full"]
     cells = [
         _cell(f'<a href="#play-{esc(_anchor(row.network_id))}">{esc(row.network_id)}</a>', index, raw=True),
-        _cell(row.description if not row.note else f"{row.description} ({row.note})"),
-        _cell(gi), _cell(row.protocol), _cell(p.n, p.n),
+        _cell(model, model), _cell(gi, gi), _cell(row.protocol, row.protocol), _cell(p.n, p.n),
         _cell(f"<b>{_pct(full)}</b>", full, raw=True), _cell(ci, lo), _cell(seeds, std),
         _cell("" if paper is None else paper.full, None if paper is None else paper.full),
         _cell("" if paper is None else f"{full - paper.full:+.0f}", None if paper is None else full - paper.full),
@@ -165,21 +167,24 @@ def table2_row(index: int, row: Row, clips: RowClips | None) -> str:
         _cell(_pct(touch), touch),
         _cell("" if paper is None else paper.touch, None if paper is None else paper.touch),
         _cell(_pct(p.stop_percent()), p.stop_percent()),
-        _cell(" / ".join(_pct(p.percent(o)) for o in OUTCOMES if o != "full"), cls="num"),
+        # zero-padded, so that comparing the texts compares the percentages in order (partial first)
+        _cell(" / ".join(_pct(x) for x in outcomes), "/".join(f"{x:05.1f}" for x in outcomes), cls="num"),
         _cell(_modes(p), sum(v for k, v in p.modes.items() if k != "untraced") if p.modes else None),
         random_cell,
         _cell("" if loss is None else f"{loss:.3g}", loss),
-        _cell(played, raw=True),
+        _cell(played, " ".join(_played_kinds(clips)), raw=True),
     ]
     return f'<tr data-row="{esc(row.network_id)}">{"".join(cells)}</tr>'
 
 
-def _played(network_id: str, clips: RowClips | None) -> str:
+def _played_kinds(clips: RowClips | None) -> list[str]:
     if clips is None:
-        return ""
-    parts = [f'<a href="#play-{esc(_anchor(network_id))}">{kind}</a>'
-             for kind, clip in (("success", clips.success), ("failure", clips.failure)) if clip is not None]
-    return " · ".join(parts)
+        return []
+    return [kind for kind, clip in (("success", clips.success), ("failure", clips.failure)) if clip is not None]
+
+
+def _played(network_id: str, clips: RowClips | None) -> str:
+    return " · ".join(f'<a href="#play-{esc(_anchor(network_id))}">{kind}</a>' for kind in _played_kinds(clips))
 
 
 def _anchor(network_id: str) -> str:
@@ -236,7 +241,8 @@ def answers_table(answers: Sequence[Any]) -> str:
     for a in answers:
         q, e = a.question, a.effect
         lines.append(f'<tr class="{"pooled" if q.scope == "pooled" else "part"}">' + "".join([
-            _cell(q.question), _cell(q.scope), _cell(q.label), _cell(q.claim), _cell(e.n, e.n),
+            _cell(q.question, q.question), _cell(q.scope, q.scope), _cell(q.label, q.label),
+            _cell(q.claim, q.claim), _cell(e.n, e.n),
             _cell(_pct(e.a_full), e.a_full), _cell(_pct(e.b_full), e.b_full),
             _cell(f"<b>{e.effect:+.1f}</b>", e.effect, raw=True), _cell(f"[{e.low:+.1f}, {e.high:+.1f}]", e.low),
             _cell(interval_svg(e.effect, e.low, e.high, span), e.effect, raw=True),
@@ -258,7 +264,8 @@ def comparisons_table(comps: Sequence[Comparison]) -> str:
         ci, lo = _ci(c.ours)
         full = c.ours.percent("full")
         lines.append("<tr>" + "".join([
-            _cell(c.question), _cell(c.group), _cell(", ".join(c.ids)), _cell(c.ours.n, c.ours.n),
+            _cell(c.question, c.question), _cell(c.group, c.group), _cell(", ".join(c.ids), ", ".join(c.ids)),
+            _cell(c.ours.n, c.ours.n),
             _cell(f"<b>{_pct(full)}</b>", full, raw=True), _cell(ci, lo),
             _cell("" if c.paper_full is None else _pct(c.paper_full), c.paper_full),
         ]) + "</tr>")
@@ -438,20 +445,23 @@ SCRIPT = """
 'use strict';
 function key(td){
   var v = td ? td.getAttribute('data-v') : null;
-  if (v === null || v === '') return null;
-  var x = Number(v);
-  return isNaN(x) ? v.toLowerCase() : x;
+  return v === null || v === '' ? null : v;
 }
 function sortTable(table, col, th){
   var dir = th.getAttribute('data-dir') === 'asc' ? 'desc' : 'asc';
   table.querySelectorAll('th').forEach(function(h){ h.removeAttribute('data-dir'); });
   th.setAttribute('data-dir', dir);
   var body = table.tBodies[0], rows = Array.prototype.slice.call(body.rows);
-  rows.forEach(function(r, i){ r._i = i; });
+  var keys = rows.map(function(r){ return key(r.cells[col]); });
+  // numbers when every filled cell of the column is one, else text: a text column may hold a "1.3"
+  var numeric = keys.every(function(k){ return k === null || !isNaN(Number(k)); });
+  rows.forEach(function(r, i){
+    r._i = i; r._k = keys[i] === null ? null : numeric ? Number(keys[i]) : keys[i].toLowerCase();
+  });
   rows.sort(function(a, b){
-    var ka = key(a.cells[col]), kb = key(b.cells[col]);
+    var ka = a._k, kb = b._k;
     if (ka === null || kb === null) return (ka === null) - (kb === null) || a._i - b._i;
-    var c = (typeof ka === typeof kb) ? (ka < kb ? -1 : ka > kb ? 1 : 0) : (typeof ka === 'number' ? -1 : 1);
+    var c = ka < kb ? -1 : ka > kb ? 1 : 0;
     return (dir === 'asc' ? c : -c) || a._i - b._i;
   });
   rows.forEach(function(r){ body.appendChild(r); });
@@ -477,11 +487,14 @@ function Player(el){
     });
     range.value = i; out.textContent = labels[i]; el.setAttribute('data-frame', i);
   }
-  function stop(){ if (timer !== null) { clearInterval(timer); timer = null; } button.textContent = '\\u25B6 play'; }
+  function label(what){
+    button.textContent = (what === 'play' ? '\\u25B6 ' : '\\u23F8 ') + what; button.setAttribute('aria-label', what);
+  }
+  function stop(){ if (timer !== null) { clearInterval(timer); timer = null; } label('play'); }
   function play(){
     if (i >= n - 1) show(0);
     timer = setInterval(function(){ if (i >= n - 1) { stop(); return; } show(i + 1); }, dt);
-    button.textContent = '\\u23F8 pause';
+    label('pause');
   }
   button.addEventListener('click', function(){ if (timer === null) play(); else stop(); });
   range.addEventListener('input', function(){ stop(); show(Number(range.value)); });
