@@ -287,31 +287,21 @@ def test_a_second_dagger_on_a_folder_being_written_is_refused_and_leaves_it_inta
     written), a second on that --out is one line that touches nothing; the first then finishes."""
     import threading
 
-    cfg, paused, go, failed = _one_short_round(dagger_run, tmp_path / "d"), threading.Event(), threading.Event(), []
+    from background import in_background
+
+    cfg, paused, go = _one_short_round(dagger_run, tmp_path / "d"), threading.Event(), threading.Event()
 
     def pausing(c: TrainConfig, progress: bool) -> Path:
         paused.set()
         go.wait(60)
         return _train(c, progress)
 
-    def first() -> None:
-        try:
-            run_dagger(cfg, workers=1, progress=False, train_fn=pausing)
-        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-            failed.append(exc)
-
-    thread = threading.Thread(target=first)
-    thread.start()
-    try:
+    with in_background(lambda: run_dagger(cfg, workers=1, progress=False, train_fn=pausing), go):
         assert paused.wait(120), "the first run never reached round 1's training"
         before = {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()}
         with pytest.raises(PihError, match="another pih dagger is writing"):
             run_dagger(cfg, workers=1, progress=False, train_fn=_train)
         assert {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()} == before
-    finally:
-        go.set()
-        thread.join(120)
-    assert not failed, failed
     assert [r["round"] for r in json.loads((cfg.out / DAGGER_FILE).read_text())["rounds"]] == [0, 1]
 
 

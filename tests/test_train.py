@@ -353,9 +353,10 @@ def test_a_second_train_on_a_run_being_written_is_refused_and_leaves_it_intact(
 
     from safetensors.torch import save
 
+    from background import in_background
     from pih.io import atomic_path
 
-    out, writing, go, failed = tmp_path / "run", threading.Event(), threading.Event(), []
+    out, writing, go = tmp_path / "run", threading.Event(), threading.Event()
 
     def paused(target: Path, tensors: dict, metadata: dict | None = None) -> None:
         """pih.io.write_safetensors, paused once between the temporary checkpoint and its rename."""
@@ -366,16 +367,7 @@ def test_a_second_train_on_a_run_being_written_is_refused_and_leaves_it_intact(
                 go.wait(60)
 
     monkeypatch.setattr(train_mod, "write_safetensors", paused)
-
-    def first() -> None:
-        try:
-            train(_cfg(demos, out, "eef", epochs=2), progress=False)
-        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-            failed.append(exc)
-
-    thread = threading.Thread(target=first)
-    thread.start()
-    try:
+    with in_background(lambda: train(_cfg(demos, out, "eef", epochs=2), progress=False), go):
         assert writing.wait(60), "the first run never wrote its checkpoint"
         before = sorted(p.name for p in out.iterdir())
         capsys.readouterr()
@@ -384,10 +376,6 @@ def test_a_second_train_on_a_run_being_written_is_refused_and_leaves_it_intact(
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "another pih train is writing" in err, err
         assert sorted(p.name for p in out.iterdir()) == before, "the refused run deleted a file of the first"
-    finally:
-        go.set()
-        thread.join(60)
-    assert not failed, failed
     assert json.loads((out / "summary.json").read_text())["epochs_run"] == 2
     assert Policy.load(out).spec.name == "eef" and not list(out.glob(".tmp-*"))
 
