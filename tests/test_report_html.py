@@ -348,6 +348,28 @@ def test_a_click_sorts_text_columns_and_the_outcome_column_too(study, chromium: 
     assert checked >= 6  # columns whose rows differ, so that their order is a real check
 
 
+def test_a_header_sorts_from_the_keyboard_and_says_how(study, chromium: str) -> None:
+    """Each header takes the keyboard focus; Enter on it sorts as a click does, and the header's
+    aria-sort says the direction (a screen reader's only cue), cleared on the other headers."""
+    with Browser(chromium) as browser:
+        browser.load(_url(study["page"]))
+        assert browser.evaluate("[...document.querySelectorAll('table.sortable thead th')]"
+                                ".every(h => h.tabIndex === 0)")
+        header = browser.evaluate("[...document.querySelectorAll('#table2 thead th')].map(h => h.textContent)")
+        col = header.index("Model")
+        texts = _column(browser, "table2", col)
+        press = ("(() => {{ const h = document.querySelectorAll('#table2 thead th')[{col}];"
+                 " h.dispatchEvent(new KeyboardEvent('keydown', {{key: 'Enter', bubbles: true}}));"
+                 " return h.getAttribute('aria-sort'); }})()")
+        assert browser.evaluate(press.format(col=col)) == "ascending"
+        assert _column(browser, "table2", col) == sorted(texts, key=str.lower)
+        _click_header(browser, "table2", 0)
+        sorts = browser.evaluate("[...document.querySelectorAll('#table2 thead th')]"
+                                 ".map(h => h.getAttribute('aria-sort'))")
+        assert sorts[0] == "ascending" and sorts.count(None) == len(sorts) - 1
+        assert browser.problems() == []
+
+
 def test_the_browser_check_catches_a_broken_page(chromium: str, tmp_path: Path) -> None:
     """The same checks fail on a page with a missing image, a console error and an exception."""
     page = tmp_path / "broken.html"

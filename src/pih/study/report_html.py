@@ -449,8 +449,8 @@ function key(td){
 }
 function sortTable(table, col, th){
   var dir = th.getAttribute('data-dir') === 'asc' ? 'desc' : 'asc';
-  table.querySelectorAll('th').forEach(function(h){ h.removeAttribute('data-dir'); });
-  th.setAttribute('data-dir', dir);
+  table.querySelectorAll('th').forEach(function(h){ h.removeAttribute('data-dir'); h.removeAttribute('aria-sort'); });
+  th.setAttribute('data-dir', dir); th.setAttribute('aria-sort', dir === 'asc' ? 'ascending' : 'descending');
   var body = table.tBodies[0], rows = Array.prototype.slice.call(body.rows);
   var keys = rows.map(function(r){ return key(r.cells[col]); });
   // numbers when every filled cell of the column is one, else text: a text column may hold a "1.3"
@@ -468,7 +468,11 @@ function sortTable(table, col, th){
 }
 document.querySelectorAll('table.sortable').forEach(function(table){
   table.querySelectorAll('thead th').forEach(function(th, col){
+    th.tabIndex = 0;  // sortable from the keyboard too: Tab to a header, Enter or Space
     th.addEventListener('click', function(){ sortTable(table, col, th); });
+    th.addEventListener('keydown', function(e){
+      if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); sortTable(table, col, th); }
+    });
   });
 });
 function Player(el){
