@@ -16,3 +16,11 @@ class PihError(Exception):
 
 class RenderingUnavailable(PihError):
     """No working headless OpenGL backend (EGL or OSMesa) could be created."""
+
+
+def is_integer(value: object) -> bool:
+    """Whether a setting is a whole number a user meant as one: a Python or numpy integer, not a
+    bool (nor a float, however whole)."""
+    import numbers
+
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)

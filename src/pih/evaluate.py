@@ -28,7 +28,6 @@ The record (``docs/ARCHITECTURE.md``, "Evaluation record") is a JSON-able dict; 
 from __future__ import annotations
 
 import dataclasses
-import numbers
 import os
 import sys
 import time
@@ -42,7 +41,7 @@ import numpy as np
 
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.pool import PROCESS_POOL
-from pih.errors import PihError
+from pih.errors import PihError, is_integer
 from pih.threads import (  # noqa: F401  (limit_threads: re-exported)
     SMALL_NETWORK_THREADS, exit_with_parent, limit_threads, thread_limit,
 )
@@ -96,7 +95,7 @@ class EvalSettings:
             value = getattr(self, name)
             if value is None and name == "max_steps":
                 continue
-            if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+            if not is_integer(value):
                 raise PihError(f"invalid eval setting: {name} must be an integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.trace not in TRACE_MODES:

@@ -55,7 +55,7 @@ import torch
 from pih.data import features as feats
 from pih.data.augment import AUGMENTATIONS, DEFAULT_COPIES, DEFAULT_PAD, MAX_PAD, random_shift_torch
 from pih.data.demos import SplitArrays
-from pih.errors import PihError
+from pih.errors import PihError, is_integer
 from pih.io import atomic_path, read_json, write_json, write_safetensors
 from pih.optim import LeanAdam
 from pih.policies.chunking import CHUNK_EXECUTIONS, DEFAULT_DECAY, ChunkSpec
@@ -181,17 +181,17 @@ class TrainConfig:
     def _check_numbers(self) -> None:
         """Integer fields as ``int`` (a numpy integer converted) and number fields as ``float``; anything
         else (``epochs=2.5``, a string, a bool) is a :class:`PihError`, before training writes a file."""
-        for name, kind, cast in (*((n, numbers.Integral, int) for n in _INT_FIELDS),
-                                 *((n, numbers.Real, float) for n in _REAL_FIELDS)):
+        for name, cast in (*((n, int) for n in _INT_FIELDS), *((n, float) for n in _REAL_FIELDS)):
             value = getattr(self, name)
-            if not isinstance(value, kind) or isinstance(value, bool):
+            ok = is_integer(value) if cast is int else isinstance(value, numbers.Real) and not isinstance(value, bool)
+            if not ok:
                 what = "an integer" if cast is int else "a number"
                 raise PihError(f"invalid training setting: {name} must be {what}, got {value!r}")
             object.__setattr__(self, name, cast(value))
 
     def _chunk_checks(self) -> list[tuple[bool, str]]:
         return [
-            (isinstance(self.chunk, int) and self.chunk >= 1, "chunk must be >= 1"),
+            (self.chunk >= 1, "chunk must be >= 1"),  # an int: _check_numbers
             (self.chunk_exec in CHUNK_EXECUTIONS, f"chunk exec must be one of {', '.join(CHUNK_EXECUTIONS)}"),
             (math.isfinite(self.chunk_decay), "chunk decay must be a finite number"),
             (self.chunk == 1 or self.horizon == 1,
@@ -443,8 +443,7 @@ def _prepare_out_dir(cfg: TrainConfig) -> bool:
     refused new run never costs the old one)."""
     from pih.io import check_folder, remove_stale_in
 
-    out = cfg.out
-    check_folder(out, "--out")
+    out = cfg.out  # checked by train() before it locked the folder
     if cfg.encoder_store is not None:
         check_folder(cfg.encoder_store, "--encoder-store")
     remove_stale_in(out)  # a kill during a write leaves only temporary files: they hold nothing
@@ -610,7 +609,6 @@ class LoopState:
 
 def _save_state(out: Path, model: torch.nn.Module, best: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
                 generator: torch.Generator, loop: LoopState) -> None:
-
     tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
     tensors.update({f"best/{k}": v for k, v in best.items()})
     opt = optimizer.state_dict()
@@ -847,7 +845,6 @@ def _content_ids(header: Mapping[str, Any]) -> dict[str, str | None]:
 def _finish(run: _Run, loop: LoopState, best: dict[str, torch.Tensor], encoder: ImageEncoder | None,
             fingerprint: str, content: Mapping[str, str | None]) -> dict:
     """Write model.safetensors, the plot and summary.json (last); returns the summary."""
-
     out, cfg = run.cfg.out, run.cfg
     module = _final_module(run, best, encoder)
     frozen = not run.finetune  # its encoder lives in the encoder store (config.json says which file)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import numbers
 import os
 import sys
 import time
@@ -37,7 +36,7 @@ from pih.data.shards import (
 from pih.data.workers import Job, default_workers, run_episodes
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.peg_in_hole import EnvConfig
-from pih.errors import PihError
+from pih.errors import PihError, is_integer
 from pih.expert import ExpertConfig
 from pih.io import atomic_path
 
@@ -144,24 +143,19 @@ def collect(
 def _check_settings(episodes: Any, seed: Any, hole: Any, workers: Any, resume: bool, force: bool,
                     env_config: EnvConfig) -> int:
     """Validate the settings; returns the number of workers to use."""
-    if not _is_int(episodes) or episodes < 1:
+    if not is_integer(episodes) or episodes < 1:
         raise PihError(f"invalid setting: episodes must be a positive integer, got {episodes!r}")
-    if not _is_int(seed) or seed < 0:
+    if not is_integer(seed) or seed < 0:
         raise PihError(f"invalid setting: seed must be an integer >= 0, got {seed!r}")
     if hole not in HOLE_MODES:
         raise PihError(f"invalid setting: unknown hole mode {hole!r}; use one of {', '.join(HOLE_MODES)}")
-    if workers is not None and (not _is_int(workers) or workers < 1):
+    if workers is not None and (not is_integer(workers) or workers < 1):
         raise PihError(f"invalid setting: workers must be an integer >= 1, got {workers!r}")
     if resume and force:
         raise PihError("use either --resume (finish a collection) or --force (start over), not both")
     if not env_config.observe_image:
         raise PihError("invalid setting: demonstrations record the wrist image; use an env config with observe_image=True")
     return default_workers() if workers is None else int(workers)
-
-
-def _is_int(value: Any) -> bool:
-    """An integer (numpy's too), not a bool."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 # ------------------------------------------------------ existing outputs
