@@ -211,16 +211,49 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
 
 # ------------------------------------------------------------------ evaluation records
 def _eval_file(path: Path, outcomes: list[str], reset_seeds: list[int] | None = None, policy: str = "resnet+ft-feat",
-               holes: list[list[float]] | None = None) -> str:
+               holes: list[list[float]] | None = None, training_seed: int | None = None) -> str:
     """A `pih eval --json` record at ``path`` whose episodes end in ``outcomes`` (one per episode),
-    with each episode's ``hole_position`` (m) when ``holes`` is given."""
+    with each episode's ``hole_position`` (m) when ``holes`` is given, and the policy's
+    ``training_seed`` when given."""
     seeds = RESET_SEEDS if reset_seeds is None else reset_seeds
     episodes = [{"episode": i, "seed": seeds[i], "outcome": o} for i, o in enumerate(outcomes)]
     for e, hole in zip(episodes, holes or []):
         e["hole_position"] = hole
-    path.write_text(json.dumps({"format": "pih-eval", "format_version": 1, "policy": policy, "settings": {"seed": 1},
-                                "episodes": episodes}))
+    doc = {"format": "pih-eval", "format_version": 1, "policy": policy, "settings": {"seed": 1}, "episodes": episodes}
+    if training_seed is not None:
+        doc["training_seed"] = training_seed
+    path.write_text(json.dumps(doc))
     return str(path)
+
+
+def test_records_pair_by_training_seed_whatever_order_each_side_lists_them(tmp_path: Path, capsys) -> None:
+    """Records that name their training seed pair by it: B's files given in another order than A's
+    give the comparison of the files in the same order (a pairing by position fails: seed 0's B
+    record would meet seed 1's A record). A seed on one side the other lacks, a seed twice on one
+    side, or (records from before seeds were recorded on one side) a positional pair of two named
+    seeds is one line and exit status 2."""
+    from pih.study.compare_evals import compare_evaluations, load_evaluations
+
+    rng = np.random.default_rng(11)
+    a_full, b_full = rng.random((2, 3, EPISODES)) < 0.6
+    a = [_eval_file(tmp_path / f"a{s}.json", ["full" if f else "touch" for f in a_full[s]], training_seed=s)
+         for s in range(3)]
+    b = [_eval_file(tmp_path / f"b{s}.json", ["full" if f else "touch" for f in b_full[s]], training_seed=s)
+         for s in range(3)]
+    shuffled = compare_evaluations(load_evaluations(",".join(a)), load_evaluations(",".join([b[2], b[0], b[1]])))
+    assert shuffled.effect == stats.paired_effect(b_full.astype(float), a_full.astype(float))
+    assert [r.training_seed for r in shuffled.b] == [0, 1, 2]
+    other = _eval_file(tmp_path / "b7.json", ["full"] * EPISODES, training_seed=7)
+    unnamed = _eval_file(tmp_path / "old.json", ["full"] * EPISODES)
+    for side_a, side_b, message in (
+            (",".join(a), ",".join([b[0], b[1], other]), "a2.json is of training seed 2 and side B has no record of it"),
+            (",".join(a[:2]), f"{b[0]},{b[0]}", "side B has two records of training seed 0"),
+            (",".join(a[:2]), f"{unnamed},{b[0]}", "a1.json is of training seed 1 and"),
+    ):
+        assert main(["compare", side_a, side_b]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert main(["compare", a[0], unnamed]) == 0  # a record without a seed still pairs by position
 
 
 def test_two_policies_records_pair_episode_by_episode_per_training_seed(tmp_path: Path, capsys) -> None:

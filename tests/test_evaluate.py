@@ -53,6 +53,7 @@ def test_record_schema_and_summary() -> None:
     record = json.loads(json.dumps(_expert()))  # JSON-able as it is
     assert {"checkpoint", "hole", "seed", "episodes", "summary"} <= set(record)
     assert record["hole"] == "random" and record["seed"] == 3 and "wall_s" in record["timing"]
+    assert record["training_seed"] is None  # the expert is not trained
     keys = {"episode", "seed", "outcome", "paper_outcome", "protective_stop", "steps", "depth", "peak_force",
             "hole_position", "ee"}
     for i, episode in enumerate(record["episodes"]):
@@ -368,15 +369,25 @@ def test_checkpoint_with_a_foreign_env_config_is_a_one_line_error(checkpoint: Pa
 
 
 def test_cli_evaluates_an_exported_onnx_file(checkpoint: Path, tmp_path: Path, capsys) -> None:
+    """``eval --onnx`` rolls out the file and records its controller and the training seed of its
+    checkpoint (here a copy whose config says seed 4), as a checkpoint's own record does."""
+    import shutil
+
     from pih.export import export
 
+    run = tmp_path / "seed4"
+    shutil.copytree(checkpoint, run)
+    config = json.loads((run / "config.json").read_text())
+    config["train_config"]["seed"] = 4
+    (run / "config.json").write_text(json.dumps(config))
+    assert CheckpointSource(run).training_seed() == 4
     onnx = tmp_path / "policy.onnx"
-    export(checkpoint, onnx)
+    export(run, onnx)
     out = tmp_path / "onnx.json"
     assert main(["eval", "--onnx", str(onnx), "--episodes", "2", "--max-steps", "4", "--workers", "1",
                  "--json", str(out), "--no-progress"]) == 0
     record = json.loads(out.read_text())
-    assert record["policy"] == "resnet+ft" and record["checkpoint"] == str(onnx)
+    assert record["policy"] == "resnet+ft" and record["checkpoint"] == str(onnx) and record["training_seed"] == 4
     assert record["summary"]["n"] == 2 and all(1 <= e["steps"] <= 4 for e in record["episodes"])
     capsys.readouterr()
     err = _one_line_error(["eval", "--onnx", str(tmp_path / "missing.onnx"), "--no-progress"], capsys)

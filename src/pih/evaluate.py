@@ -182,6 +182,9 @@ class PolicySource(Protocol):
     def load(self) -> BatchPolicy:
         """Build the policy (loads weights; called once per worker)."""
 
+    # Optional: ``training_seed() -> int | None``, the seed the policy was trained with (the record's
+    # ``training_seed``, by which ``pih compare`` pairs records); a source without it records None.
+
 
 class _ExpertPolicy:
     """The scripted expert, one instance per running episode, with the privileged hole position."""
@@ -281,6 +284,10 @@ class CheckpointSource:
         """The env config the checkpoint was trained in (config.json ``env_config``)."""
         return checkpoint_env_config(self.run_dir, self._config())
 
+    def training_seed(self) -> int | None:
+        """The seed it was trained with (config.json ``train_config.seed``); None where not recorded."""
+        return recorded_seed(self._config().get("train_config"))
+
     def goal_independent(self) -> bool:
         """Whether the controller reads no ``ee`` (config.json's spec says; older configs: its keys)."""
         spec = _spec(self._config())
@@ -314,6 +321,13 @@ def read_checkpoint_config(run_dir: Path) -> dict:
     if not isinstance(config, dict):
         raise PihError(f"checkpoint config {run_dir / 'config.json'} is not a JSON object")
     return config
+
+
+def recorded_seed(train_config: Any) -> int | None:
+    """``train_config["seed"]`` of a checkpoint's (or an exported file's) recorded training settings
+    as an int; None where there is none."""
+    seed = train_config.get("seed") if isinstance(train_config, Mapping) else None
+    return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
 
 
 def _spec(config: Mapping[str, Any]) -> dict:
@@ -737,6 +751,11 @@ def evaluate(
     })
 
 
+def _training_seed(source: PolicySource) -> int | None:
+    seed = getattr(source, "training_seed", None)  # optional: the expert and older sources have none
+    return seed() if callable(seed) else None
+
+
 def _source_keys(source: PolicySource) -> tuple[str, ...]:
     keys = getattr(source, "keys", None)  # optional for sources written before keys() was asked for
     return tuple(keys()) if callable(keys) else OBS_KEYS
@@ -748,7 +767,7 @@ def _record(source: PolicySource, settings: EvalSettings, env_config: EnvConfig,
 
     return {
         "format": RECORD_FORMAT, "format_version": RECORD_VERSION,
-        "checkpoint": source.describe(), "policy": source.name(),
+        "checkpoint": source.describe(), "policy": source.name(), "training_seed": _training_seed(source),
         "goal_independent": source.goal_independent(),
         "hole": settings.to_dict()["hole"], "seed": settings.seed,
         "settings": settings.to_dict(), "env_config": env_config.to_dict(),

@@ -463,6 +463,13 @@ class OnnxSource:
         except TypeError as exc:
             raise PihError(f"{self.path} has an env config this version does not know ({exc}); export it again") from exc
 
+    def training_seed(self) -> int | None:
+        """The seed its checkpoint was trained with (the metadata's ``provenance.train_config.seed``);
+        None where not recorded."""
+        from pih.evaluate import recorded_seed
+
+        return recorded_seed((self._metadata().get("provenance") or {}).get("train_config"))
+
     def goal_independent(self) -> bool:
         """Whether the exported controller reads no ``ee`` (its metadata says)."""
         return bool(self._metadata()["goal_independent"])

@@ -15,8 +15,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                     "they share from the same initial conditions, and print the paired change B - A in full "
                     "insertion points per row and pooled (two-stage bootstrap interval, McNemar's exact test), the "
                     "1-step test losses and how each study's verdicts on the paper's questions moved. Given "
-                    "`pih eval --json` records instead (one per training seed, comma-separated, in the same order "
-                    "on both sides), pair them episode by episode: an int8 file against its fp32 one, say.",
+                    "`pih eval --json` records instead (one per training seed, comma-separated; paired by the "
+                    "training seed each names, else in the order given), pair them episode by episode: an int8 "
+                    "file against its fp32 one, say.",
     )
     p.add_argument("a", type=str, help="study folder A (the baseline), or A's evaluation records: a.json[,a2.json...]")
     p.add_argument("b", type=str, help="study folder B (the change), or B's evaluation records")

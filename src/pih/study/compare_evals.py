@@ -3,14 +3,16 @@
 ``pih eval --json`` records each episode's reset ``seed``, derived from the evaluation seed and
 the episode's index, so two evaluations with the same seed and episode count start every
 insertion from the same initial condition: the fp32 and int8 files of one checkpoint, or a
-checkpoint and its exported file. Each side may be several records (one per training seed, in the
-same order on both sides): the two-stage bootstrap of :mod:`pih.study.stats` then resamples the
-seeds and, within them, the initial conditions, as the study's questions do.
+checkpoint and its exported file. Each side may be several records (one per training seed): the
+two-stage bootstrap of :mod:`pih.study.stats` then resamples the seeds and, within them, the
+initial conditions, as the study's questions do.
 
-The pairing is checked, not assumed: each record pair must hold the same episodes from the same
-reset seeds and with the hole at the same place (one seed under ``--hole fixed`` and ``random``
-gives the same start relative to the hole, not the same hole), else :class:`PihError` names the
-first that differs. Besides full insertion, the other outcome classes of both sides are reported
+Records pair by their ``training_seed`` where every record of both sides has one (each seed once
+per side, the same seeds on both; the order given is then free), else in the order given, and a
+pair whose recorded seeds differ is refused. The pairing is checked, not assumed: each record
+pair must hold the same episodes from the same reset seeds and with the hole at the same place
+(one seed under ``--hole fixed`` and ``random`` gives the same start relative to the hole, not the
+same hole), else :class:`PihError` names the first that differs. Besides full insertion, the other outcome classes of both sides are reported
 (a reduced-precision policy that fails differently, by force aborts rather than timeouts, is worth
 seeing).
 """
@@ -41,6 +43,8 @@ class EvalRecord:
     episodes: list[dict]
     """Episodes in index order: ``episode``, reset ``seed``, ``outcome``, ``hole`` (the recorded
     hole position, m; None in a record without one)."""
+    training_seed: int | None = None
+    """The policy's training seed (None: the expert, or a record written before pih recorded it)."""
 
 
 @dataclass(frozen=True)
@@ -81,7 +85,10 @@ def eval_record(doc: Any, path: Path) -> EvalRecord:
         raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
     if not episodes:
         raise PihError(f"{path} holds no episodes")
-    return EvalRecord(Path(path), str(doc.get("policy", "?")), episodes)
+    seed = doc.get("training_seed")
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+        raise PihError(f"{path}: training_seed {seed!r} is not an integer")
+    return EvalRecord(Path(path), str(doc.get("policy", "?")), episodes, seed)
 
 
 def load_evaluations(arg: str) -> tuple[EvalRecord, ...]:
@@ -91,10 +98,34 @@ def load_evaluations(arg: str) -> tuple[EvalRecord, ...]:
     return tuple(eval_record(read_json(path, "evaluation record"), path) for path in paths)
 
 
-def _check_pairs(a: Sequence[EvalRecord], b: Sequence[EvalRecord]) -> None:
+def pair_records(a: Sequence[EvalRecord],
+                 b: Sequence[EvalRecord]) -> tuple[tuple[EvalRecord, ...], tuple[EvalRecord, ...]]:
+    """Side B's records in the order that pairs them with side A's: by training seed where every
+    record has one, else as given; :class:`PihError` when the sides cannot be paired (other counts,
+    a seed twice on one side, seeds on one side that the other lacks, a pair of other seeds)."""
     if len(a) != len(b):
         raise PihError(f"A has {len(a)} evaluation record(s) and B {len(b)}: give one per training seed on each side, "
                        "in the same order")
+    if all(r.training_seed is not None for r in (*a, *b)):
+        for side, records in (("A", a), ("B", b)):
+            seeds = [r.training_seed for r in records]
+            if len(set(seeds)) != len(seeds):
+                twice = next(s for s in seeds if seeds.count(s) > 1)
+                raise PihError(f"side {side} has two records of training seed {twice}: give one per training seed")
+        by_seed = {r.training_seed: r for r in b}
+        missing = [r for r in a if r.training_seed not in by_seed]
+        if missing:
+            raise PihError(f"{missing[0].path} is of training seed {missing[0].training_seed} and side B has no record "
+                           f"of it (B's seeds: {sorted(by_seed)}): give the same training seeds on both sides")
+        return tuple(a), tuple(by_seed[r.training_seed] for r in a)
+    for ra, rb in zip(a, b):
+        if None not in (ra.training_seed, rb.training_seed) and ra.training_seed != rb.training_seed:
+            raise PihError(f"{ra.path} is of training seed {ra.training_seed} and {rb.path} of {rb.training_seed}: "
+                           "give the records of one training seed in the same place on both sides")
+    return tuple(a), tuple(b)
+
+
+def _check_pairs(a: Sequence[EvalRecord], b: Sequence[EvalRecord]) -> None:
     for ra, rb in zip(a, b):
         if len(ra.episodes) != len(rb.episodes):
             raise PihError(f"{ra.path} has {len(ra.episodes)} episodes and {rb.path} {len(rb.episodes)}: "
@@ -143,7 +174,9 @@ def _names(records: Sequence[EvalRecord]) -> str:
 
 def compare_evaluations(a: Sequence[EvalRecord], b: Sequence[EvalRecord],
                         resamples: int = stats.RESAMPLES) -> EvalComparison:
-    """Pair side A's records with side B's, record by record and episode by episode; B - A."""
+    """Pair side A's records with side B's (:func:`pair_records`), then episode by episode; B - A.
+    The comparison's ``b`` holds B's records in the paired order."""
+    a, b = pair_records(a, b)
     _check_pairs(a, b)
     effect = stats.paired_effect(_full(b), _full(a), resamples)
     return EvalComparison(tuple(a), tuple(b), effect, _outcome_percent(a), _outcome_percent(b))
