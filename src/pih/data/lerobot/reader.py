@@ -38,7 +38,7 @@ import pyarrow.parquet as pq
 
 from pih.data.hdf5 import open_demos, root_attrs, write_demos
 from pih.data.lerobot import layout as L
-from pih.data.lerobot.video import VideoReader
+from pih.data.lerobot.video import TOLERANCE_S, VideoReader
 from pih.data.schema import SPLITS, Episode, demo_index, demo_name
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.peg_in_hole import PHASES, EnvConfig
@@ -207,7 +207,7 @@ class _DataFiles:
         self.source = source
         features = source.info["features"]
         self.columns = [k for k in (L.STATE, L.FORCE, L.ACTION, L.EXECUTED, L.PHASE, L.REWARD, L.DONE) if k in features]
-        self.columns += ["index", "episode_index", "frame_index"]
+        self.columns += ["index", "episode_index", "frame_index", "timestamp"]
         self._path: Path | None = None
         self._table: pa.Table | None = None
         self._index: np.ndarray | None = None
@@ -224,6 +224,13 @@ class _DataFiles:
             raise PihError(f"LeRobot dataset {self.source.root}: episode {row['episode_index']}'s frames in {path} "
                            f"do not match its metadata (index {first}..{last - 1}, length {row['length']}, "
                            f"frame_index from 0)")
+        times = _column(self.source, frames, "timestamp", 1).reshape(-1)
+        off = np.flatnonzero(~(np.abs(times - np.arange(len(times)) / self.source.fps) <= TOLERANCE_S))
+        if off.size:
+            j = int(off[0])
+            raise PihError(f"LeRobot dataset {self.source.root}: episode {row['episode_index']}'s frame {j} in {path} "
+                           f"has timestamp {times[j]:.6g} s, not frame_index / fps = {j / self.source.fps:.6g} s "
+                           f"(tolerance {TOLERANCE_S} s): pih reads the frames at fixed steps of 1 / fps")
         return frames
 
     def _read(self, path: Path) -> pa.Table:
