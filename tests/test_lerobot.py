@@ -252,6 +252,33 @@ def test_import_gives_back_the_exported_file(exported: Path, demos: Path, tmp_pa
         assert json.loads(back.attrs["imported_from"])["path"] == str(exported.resolve())
 
 
+def test_a_merge_of_pih_exports_imports_each_episode_named_by_its_index(exported: Path, source: dict,
+                                                                        tmp_path: Path, capsys) -> None:
+    """LeRobot's ``aggregate_datasets`` keeps each part's ``pih/demo`` column, so a merge of two pih
+    exports names ``demo_0`` twice (here: episode 3 named like episode 0). The import names every
+    demo ``demo_<episode_index>``, each holding that episode's own arrays and split, and its summary
+    line says so; a name that is not pih's ``demo_<N>`` is still refused (one line, exit 2)."""
+    root = tmp_path / "merged"
+    shutil.copytree(exported, root)
+    rows = _episodes(root)
+    _rewrite(root / EPISODES, _set("pih/demo", rows[0]["pih/demo"], episode=3))
+    out = tmp_path / "merged.hdf5"
+    capsys.readouterr()
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(root), "--out", str(out), "--no-progress"]) == 0
+    assert "demos named demo_<episode_index> (pih/demo repeats" in capsys.readouterr().out
+    with open_demos(out) as back:
+        assert sorted(back.demos, key=lambda n: int(n.split("_")[1])) == [f"demo_{i}" for i in range(len(rows))]
+        for row in rows:
+            original, name = source["episodes"][row["pih/demo"]], f"demo_{row['episode_index']}"
+            assert np.array_equal(back.array(name, "ee"), original.ee) and back.outcome(name) == original.outcome
+            assert row["split"] is None or name in back.split(row["split"])
+    _rewrite(root / EPISODES, _set("pih/demo", "trial_3", episode=2))
+    assert main(["import-dataset", "--format", "lerobot", "--data", str(root), "--out", str(tmp_path / "bad.hdf5"),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "episode 2 has a bad pih/demo 'trial_3' (pih's are demo_<N>)" in err[0], err
+
+
 def test_a_noise_injected_collection_keeps_its_executed_actions(tmp_path: Path) -> None:
     """A DART collection (``pih collect``'s default) exports its executed actions as their own
     feature beside the clean labels (exactly, frame by frame; an episode the noise left alone
@@ -654,8 +681,7 @@ DISAGREE = {
                     "episode_index in the episodes metadata is not 0..4"),
     "no column": (lambda r: _rewrite(r / EPISODES, lambda rows: [x.pop("dataset_to_index") for x in rows]),
                   "the episodes metadata has no column dataset_to_index"),
-    "repeated demo": (lambda r: _rewrite(r / EPISODES, _set("pih/demo", "demo_0")),
-                      "bad or repeated pih/demo 'demo_0'"),
+    "bad demo": (lambda r: _rewrite(r / EPISODES, _set("pih/demo", "demo_07")), "has a bad pih/demo 'demo_07'"),
     "split": (lambda r: _rewrite(r / EPISODES, _set("split", "holdout")), "has split 'holdout'"),
     "full in no split": (lambda r: _rewrite(r / EPISODES, _set("split", lambda row: None if row["episode_index"]
                                                                   in (1, 3) else "train")),

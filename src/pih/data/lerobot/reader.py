@@ -108,13 +108,18 @@ class ImportSummary:
     splits: dict[str, int]
     bytes: int
     seconds: float
+    renamed: bool = False
+    """Whether the demos are named by ``episode_index`` because ``pih/demo`` repeats a name."""
 
     def line(self) -> str:
-        """One line: episodes per outcome, samples, the file written and its size, the split sizes, seconds."""
+        """One line: episodes per outcome, samples, the file written and its size, the split sizes,
+        how the demos were named where not by ``pih/demo``, seconds."""
         outcomes = ", ".join(f"{k} {v}" for k, v in self.outcomes.items())
         splits = "/".join(str(self.splits[s]) for s in SPLITS)
+        named = f"; demos named demo_<episode_index> ({L.DEMO_COLUMN} repeats: a merge of pih exports?)" \
+            if self.renamed else ""
         return (f"{self.episodes} episodes ({outcomes}), {self.frames} samples -> {self.out} "
-                f"{self.bytes / 1e6:.1f} MB; train/valid/test {splits}; {self.seconds:.1f} s")
+                f"{self.bytes / 1e6:.1f} MB; train/valid/test {splits}{named}; {self.seconds:.1f} s")
 
 
 # ------------------------------------------------------------------ opening
@@ -256,17 +261,17 @@ def _consistent(frames: pa.Table, row: dict[str, Any]) -> bool:
 
 
 def read_episodes(source: LeRobotSource) -> Iterator[tuple[str, Episode, str | None]]:
-    """``(demo name, episode, split or None)`` of every episode, in episode order; frames decoded
-    from the video by timestamp (``from_timestamp + frame_index / fps``)."""
+    """``(demo name, episode, split or None)`` of every episode, in episode order (names as
+    :func:`demo_names` gives them); frames decoded from the video by timestamp
+    (``from_timestamp + frame_index / fps``)."""
     data = _DataFiles(source)
-    names: set[str] = set()
+    names, _ = demo_names(source)
     with VideoReader() as video:
-        for row in source.episodes:
+        for row, name in zip(source.episodes, names):
             frames = data.rows(row)
             length = int(row["length"])
             start = float(row[L.video_column(source.image_key, "from_timestamp")])
             image = video.frames(source.video_path(row), start, length, source.fps)
-            name = _name(source, row, names)
             yield name, _episode(source, row, frames, image), _split(source, row)
 
 
@@ -335,13 +340,19 @@ def _value(row: dict[str, Any], column: str, default: Any) -> Any:
     return default if value is None else value
 
 
-def _name(source: LeRobotSource, row: dict[str, Any], seen: set[str]) -> str:
-    name = str(_value(row, L.DEMO_COLUMN, demo_name(int(row["episode_index"]))))
-    if not _DEMO_RE.match(name) or name != demo_name(demo_index(name)) or name in seen:
-        raise PihError(f"LeRobot dataset {source.root}: episode {row['episode_index']} has a bad or repeated "
-                       f"{L.DEMO_COLUMN} {name!r}")
-    seen.add(name)
-    return name
+def demo_names(source: LeRobotSource) -> tuple[list[str], bool]:
+    """Each episode's demo name, in episode order, and whether they are ``demo_<episode_index>``
+    because the ``pih/demo`` column repeats a name: LeRobot's ``aggregate_datasets`` keeps every
+    part's column, so a merge of several pih exports holds ``demo_0`` once per part (the splits
+    and per-episode columns stay each part's). A name that is not ``demo_<N>`` is a :class:`PihError`."""
+    given = [str(_value(row, L.DEMO_COLUMN, demo_name(int(row["episode_index"])))) for row in source.episodes]
+    for row, name in zip(source.episodes, given):
+        if not _DEMO_RE.match(name) or name != demo_name(demo_index(name)):
+            raise PihError(f"LeRobot dataset {source.root}: episode {row['episode_index']} has a bad "
+                           f"{L.DEMO_COLUMN} {name!r} (pih's are demo_<N>)")
+    if len(set(given)) == len(given):
+        return given, False
+    return [demo_name(int(row["episode_index"])) for row in source.episodes], True
 
 
 def _outcome(source: LeRobotSource, row: dict[str, Any]) -> str:
@@ -405,7 +416,7 @@ def import_lerobot(data: str | Path, out: str | Path, image_key: str = L.IMAGE, 
     counts = {o: sum(1 for v in outcomes.values() if v == o) for o in OUTCOMES}
     return ImportSummary(out=out, episodes=len(outcomes), frames=frames,
                          outcomes={k: v for k, v in counts.items() if v}, splits=splits, bytes=out.stat().st_size,
-                         seconds=time.perf_counter() - start)
+                         seconds=time.perf_counter() - start, renamed=demo_names(source)[1])
 
 
 def _check_every_full_episode_has_a_split(source: LeRobotSource) -> None:
