@@ -370,6 +370,39 @@ def test_a_header_sorts_from_the_keyboard_and_says_how(study, chromium: str) -> 
         assert browser.problems() == []
 
 
+def test_a_long_table_keeps_its_header_in_view_while_it_scrolls(study, chromium: str) -> None:
+    """A table taller than the window scrolls inside its box, whose header row stays at the box's top:
+    with the box only scrolling sideways the header was sticky to nothing and left the screen. Here
+    Table 2's rows are repeated until it is three windows tall."""
+    with Browser(chromium, 1280, 600) as browser:
+        browser.load(_url(study["page"]))
+        state = browser.evaluate("""(() => {
+            const table = document.getElementById('table2'), body = table.tBodies[0], box = table.closest('.scroll');
+            const rows = [...body.rows];
+            while (table.offsetHeight < 3 * innerHeight) rows.forEach(r => body.appendChild(r.cloneNode(true)));
+            box.scrollIntoView();
+            box.scrollTop = box.scrollHeight / 2;
+            const th = table.tHead.rows[0].cells[0].getBoundingClientRect(), b = box.getBoundingClientRect();
+            return [box.scrollTop, b.height, innerHeight, th.top - b.top, th.bottom]; })()""")
+        scrolled, height, window, offset, bottom = state
+        assert scrolled > 0 and height <= window, state
+        assert abs(offset) < 1 and 0 < bottom <= window, state
+        assert browser.problems() == []
+
+
+def test_a_phone_wide_window_never_scrolls_the_page_sideways(study, chromium: str) -> None:
+    """At 375 CSS px (a phone) the page is no wider than the window: the tables scroll inside their
+    boxes and a player shrinks to the width (its 392 px made the whole page scroll sideways)."""
+    with Browser(chromium, 375, 700) as browser:
+        browser.load(_url(study["page"]))
+        page, window = browser.evaluate("[document.documentElement.scrollWidth, document.documentElement.clientWidth]")
+        assert page <= window <= 375, (page, window)  # clientWidth: the window less its vertical scrollbar
+        players = browser.evaluate("[...document.querySelectorAll('figure.player')]"
+                                   ".map(p => p.getBoundingClientRect().right)")
+        assert players and max(players) <= window, players
+        assert browser.problems() == []
+
+
 def test_the_browser_check_catches_a_broken_page(chromium: str, tmp_path: Path) -> None:
     """The same checks fail on a page with a missing image, a console error and an exception."""
     page = tmp_path / "broken.html"

@@ -123,7 +123,7 @@ TABLE2_HEADER: tuple[tuple[str, str], ...] = (
     ("n", "insertions pooled over training seeds"),
     ("Full %", "our full insertions"),
     ("95% CI", "Wilson 95 % interval of our full %"),
-    ("Per seed", "each training seed's full %, then mean ± sd"),
+    ("Per seed", "each training seed's full %, then mean ± sd; sorts by the sd across seeds"),
     ("Paper full %", "the paper's Table 2 (20 insertions on the real robot)"),
     ("Ours − paper", "full-insertion points, ours minus the paper's"),
     ("Partial %", "ours, the paper's grade: entered the hole and stopped short"),
@@ -416,7 +416,7 @@ body{font:14px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,"DejaVu Sans",sans
 margin:0;padding:16px 24px;background:#fff}
 h1{font-size:19px;margin:0 0 4px}
 h2{font-size:18px;margin:28px 0 8px;border-bottom:1px solid var(--line);padding-bottom:4px}
-h3{font-size:15px;margin:18px 0 6px}small,.meta,.hint{color:var(--muted)}.scroll{overflow-x:auto;max-width:100%}
+h3{font-size:15px;margin:18px 0 6px}small,.meta,.hint{color:var(--muted)}.scroll{overflow:auto;max-width:100%;max-height:85vh}
 table{border-collapse:collapse;font-size:12.5px}
 th,td{border:1px solid var(--line);padding:3px 6px;text-align:left;vertical-align:top}
 th{background:var(--head);cursor:pointer;user-select:none;position:sticky;top:0}
@@ -428,16 +428,17 @@ th{font-size:11.5px;font-weight:600}#table2 td:nth-child(2){min-width:13em}
 .verdict.undecided{color:var(--und)}svg.ci .zero{stroke:#999;stroke-dasharray:2 2}
 svg.ci .bar{stroke:#333;stroke-width:2}svg.ci .dot{fill:#333}.fig{margin:12px 0}
 .fig img{max-width:100%;height:auto;border:1px solid var(--line)}.pair{display:flex;flex-wrap:wrap;gap:16px}
-.player,.missing{margin:0;border:1px solid var(--line);border-radius:6px;padding:8px;width:392px}
-.missing{color:var(--muted)}.views{display:flex;gap:8px;align-items:flex-end}
+.player,.missing{margin:0;border:1px solid var(--line);border-radius:6px;padding:8px;width:392px;max-width:100%}
+.missing{color:var(--muted)}.views{display:flex;gap:8px;align-items:flex-end;overflow-x:auto}
 .view{background-repeat:no-repeat;background-position:0 0;border:1px solid var(--line)}
 .view.wrist{image-rendering:pixelated}.controls{display:flex;gap:8px;align-items:center;margin:6px 0}
 .controls input{flex:1}.controls output{font-size:12px;min-width:0;color:var(--muted)}
-svg.chart{display:block;font-size:9px;fill:var(--muted)}svg.chart .frame{fill:none;stroke:var(--line)}
+svg.chart{display:block;font-size:9px;fill:var(--muted);max-width:100%;height:auto}svg.chart .frame{fill:none;stroke:var(--line)}
 svg.chart .zero{stroke:#bbb;stroke-dasharray:2 2}svg.chart .cursor{stroke:#c4321b;stroke-width:1.2}
 .tag{display:inline-block;border-radius:3px;padding:0 5px;color:#fff;font-size:12px}
 .tag.success{background:var(--ok)}.tag.failure{background:var(--bad)}.hint{font-size:11.5px;margin:4px 0 0}
 .note{color:var(--bad)}ul.notes li{margin:3px 0}
+@media (max-width:600px){body{padding:12px 8px}}
 """
 
 SCRIPT = """
