@@ -460,6 +460,27 @@ def test_the_help_quotes_the_presets_defaults(cli_help: dict) -> None:
     assert "(default thorough)" in cli_help["sweep"]["preset"]
 
 
+def test_the_help_names_every_preset_and_condition_set_and_no_other(cli_help: dict) -> None:
+    """``--preset`` and ``--conditions`` list their names by hand (the registries import MuJoCo when
+    the parser is built); this keeps the lists equal to :data:`PRESETS` and :data:`CONDITIONS`, so a
+    preset or condition set added, renamed or removed without its help fails here."""
+    import re
+
+    from pih.envs.conditions import CONDITIONS
+    from pih.study.presets import PRESETS
+
+    def listed(text: str) -> list[str]:
+        """The names of a help text's list, ``a, b or c`` / ``a (what), b, c; more``."""
+        names = re.sub(r"\([^)]*\)", "", text).split(";")[0].replace(" or ", ", ")
+        return [n.strip() for n in names.split(",")]
+
+    for command in ("reproduce", "sweep"):
+        preset = cli_help[command]["preset"]
+        assert listed(preset.removeprefix("study size: ")) == list(PRESETS), (command, preset)
+    conditions = cli_help["reproduce"]["conditions"]
+    assert listed(conditions.split("):", 1)[1]) == list(CONDITIONS), conditions
+
+
 # ------------------------------------------------------------------ errors
 def _one_line_error(argv: list[str]) -> str:
     proc = subprocess.run([*PIH, *argv], capture_output=True, text=True, timeout=120)
