@@ -168,6 +168,25 @@ def test_metadata_records_the_checkpoint_its_encoder_and_its_train_config(traine
         assert provenance["train_config"] == policy.config["train_config"]
 
 
+def test_with_source_date_epoch_two_exports_are_the_same_bytes(trained: dict, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    """``$SOURCE_DATE_EPOCH`` (the reproducible-builds convention) is the recorded export time, so two
+    exports of one checkpoint are byte for byte the same (without it they differ by the time); a value
+    that is not whole seconds is one line and exit status 2, and nothing is written."""
+    from pih.export import OnnxPolicy, export
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    a, b = (export(trained["runs"]["eef"], tmp_path / f"{n}.onnx").out for n in "ab")
+    assert a.read_bytes() == b.read_bytes()
+    assert OnnxPolicy(a).metadata["provenance"]["exported_at"] == "2023-11-14T22:13:20+0000"
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "yesterday")
+    code, err = run_cli(["export", "--checkpoint", str(trained["runs"]["eef"]), "--out", str(tmp_path / "c.onnx")],
+                        capsys)
+    assert code == 2 and "SOURCE_DATE_EPOCH must be whole seconds since 1970 (UTC), got 'yesterday'" in err
+    assert not (tmp_path / "c.onnx").exists()
+
+
 def test_dynamic_batch_gives_the_same_rows(trained: dict, recorded: dict) -> None:
     from pih.export import OnnxPolicy
 

@@ -196,6 +196,20 @@ def units(chunk: int) -> str:
     return f"{inputs}{arrow}action float32 m base frame chunk of the next {chunk} actions (B,{chunk},3)"
 
 
+def exported_at() -> str:
+    """The export's time, ISO 8601 with its UTC offset: now, local time; or ``$SOURCE_DATE_EPOCH``
+    (whole seconds since 1970, UTC) where it is set, so that two exports of one checkpoint are the
+    same bytes (the reproducible-builds convention); :class:`PihError` when it is not such a number."""
+    import os
+
+    given = os.environ.get("SOURCE_DATE_EPOCH")
+    if given is None:
+        return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if not given.strip().isdigit():
+        raise PihError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970 (UTC), got {given!r}")
+    return time.strftime("%Y-%m-%dT%H:%M:%S+0000", time.gmtime(int(given)))
+
+
 def metadata(policy: "Policy") -> dict[str, str]:
     """The ``metadata_props`` of the exported model (:data:`META_KEYS`)."""
     from pih.policies.encoders import file_sha256
@@ -208,7 +222,7 @@ def metadata(policy: "Policy") -> dict[str, str]:
         "dataset_fingerprint": (config.get("dataset") or {}).get("fingerprint"),
         "encoder": config.get("encoder"), "train_config": config.get("train_config"),
         "trained_with": config.get("provenance"), "exported_with": provenance(),
-        "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "exported_at": exported_at(),
     }
     if config.get("augmentation") is not None:  # how the training images were augmented; the graph is the same
         source["augmentation"] = config["augmentation"]
