@@ -204,6 +204,36 @@ def test_pressing_1mm_past_contact_gives_a_force_comparable_to_the_cartesian_ser
     assert _press(0.002, xy) == pytest.approx(2 * force, rel=0.1)  # a spring: linear in the depth
 
 
+def _press_slowly(cfg: SceneConfig, depth: float) -> tuple[float, float, float]:
+    """Lower the set-point quasi-statically (0.05 mm per 0.1 s) from 0.2 mm above the flat top at the
+    workspace centre to ``depth`` m below it; returns the normal force (N), the lateral force (N)
+    and how far the tip has moved radially away from the arm's base (m)."""
+    model, data, robot = _arm(cfg)
+    xy = np.array(cfg.train_hole_xy)
+    model.body_pos[model.body(NAMES.platform_body).id] = [xy[0] - 0.025, xy[1], 0.0]  # flat top under the tip
+    robot.reset(data, np.array([*xy, cfg.platform_height + 0.0002]))
+    for _ in range(round((0.0002 + depth) / 0.00005)):
+        robot.command(data, np.array([0.0, 0.0, -0.00005]))
+        mujoco.mj_step(model, data, nstep=100)
+    assert not data.warning.number.any()
+    wrench = ForceTorqueSensor(model).true_wrench(data)
+    outward = (xy - arm6.base_position(cfg)[:2]) / np.linalg.norm(xy - arm6.base_position(cfg)[:2])
+    slid = float((robot.tip_position(data)[:2] - xy) @ outward)
+    return cfg.peg_mass * 9.81 - float(wrench[2]), float(np.hypot(wrench[0], wrench[1])), slid
+
+
+def test_a_press_slides_the_tip_outward_because_the_arm_pushes_it_harder_than_friction_holds() -> None:
+    """The joint springs couple vertical and radial: held by friction 1, the pressed tip pushes
+    outward with a lateral force above 0.3 of the normal force, so at the default friction (0.3)
+    friction cannot hold it and it slides outward, at Coulomb's limit, by more than half the
+    clearance under a 25 N press (a press carries a peg off a hole it was centred on)."""
+    normal, lateral, slid = _press_slowly(ARM.replace(friction=1.0), 0.004)
+    assert normal > 20.0 and lateral / normal > ARM.friction  # the arm's own push, friction holding
+    assert abs(slid) < 0.25 * ARM.clearance  # held: only the contact's creep
+    normal, lateral, slid = _press_slowly(ARM, 0.004)
+    assert 0.85 * ARM.friction < lateral / normal <= ARM.friction + 0.005  # sliding at mu N
+    assert slid > ARM.clearance / 2
+
 def test_the_arm_s_stiffness_follows_servo_kp() -> None:
     """The joint stiffness is scaled by ``servo_kp / 5000``: half the servo_kp, half the force
     pressing 1 mm past contact at the workspace centre."""

@@ -51,6 +51,34 @@ def test_batched_loss_equals_the_per_sample_loop(horizon: int) -> None:
     torch.testing.assert_close(batched, _loop_loss(first, ee, actions, lengths, horizon, eef), rtol=1e-12, atol=0)
 
 
+def test_eq2_worked_by_hand_on_two_samples_through_the_training_loss() -> None:
+    """The paper's eq. 2 as pih trains it, on numbers worked out by hand: the controller's action from
+    o_t against a_t, then EEf steps from the *predicted* tip (ee_t + the actions so far, never the
+    measured ee_{t+k}) against the demo's next actions, squared norms in mm^2 averaged over the
+    valid steps (1/K, not summed), then over the samples. EEf(p) = -p / 2; episodes of 3 and 2 steps.
+    Row 0: ee 0, d (1, -1/2, -1/4) mm along x, a = 0: (1 + 1/4 + 1/16) / 3 = 0.4375.
+    Row 3: ee (0, 2, 0) mm, d0 = 0 against a (0, 0, 1), EEf(0, 2, 0) = (0, -1, 0) = a_4, step 2
+    past the end: (1 + 0) / 2 = 0.5."""
+    import pih.train as train_mod
+
+    mm = 1e-3
+    far = [100, 100, 100]  # measured tips the rollout must not read
+    ee = torch.tensor([[0, 0, 0], far, far, [0, 2, 0], far], dtype=torch.float64) * mm
+    actions = torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64) * mm
+    split = train_mod.SplitTensors(None, None, ee, actions, *windows(torch.tensor([3, 2]), 3))
+    first = torch.tensor([[1, 0, 0], [0, 0, 0]], dtype=torch.float64) * mm
+
+    def controller(x, ft, tip):
+        return first
+
+    rows = torch.tensor([0, 3])
+    losses = train_mod.batch_loss(controller, split, rows, 3, lambda p: -0.5 * p)
+    torch.testing.assert_close(losses, torch.tensor([0.4375, 0.5], dtype=torch.float64), rtol=1e-12, atol=1e-12)
+    assert float(losses.mean()) == pytest.approx(0.46875, rel=1e-12)
+    one_step = train_mod.batch_loss(controller, split, rows, 1, None)  # eq. 1: the first action alone
+    torch.testing.assert_close(one_step, torch.tensor([1.0, 1.0], dtype=torch.float64), rtol=1e-12, atol=1e-12)
+
+
 def test_k1_is_the_plain_mse_in_mm2() -> None:
     first, target = torch.randn(10, 3) * 1e-3, torch.randn(10, 3) * 1e-3
     index, mask = windows(torch.tensor([10]), 1)

@@ -18,7 +18,8 @@ Measured (mujoco 4.0.1; see also :mod:`pih.sim.scene`):
   depth by ``1 / theta`` (about 17) at the wedge. Whitney's friction wedging limit for a peg free
   to turn, ``theta > c / mu = 0.065 / 0.3 = 0.218 rad = 12.5`` degrees (two-point contact at
   ``l / D < mu``), lies far beyond: here the limit is geometric, because the servo cannot turn the
-  peg, and friction does not enter it.
+  peg, and friction does not enter it (over the tested 0.1 to 1: at 4.5 degrees the peg stops
+  0.04 mm / 0.007 mm of overlap past its two-point depth; frictionless, the walls give way).
 - With a lateral grip compliance alone (2000 N/m) the jamming angle is 3.93 degrees. The peg still
   cannot turn; it gets deeper because MuJoCo's contact softness (``solref`` as a time constant)
   scales with the effective mass behind the contact, which drops from the hand's 1.05 kg to the
@@ -275,6 +276,30 @@ def test_a_peg_tilted_past_the_jamming_angle_wedges_and_a_straight_one_enters() 
     assert _push_down(_env(0.0))[0] == "full"
     assert _push_down(_env(RIGID_JAM_DEG + 0.1, grip_angular_stiffness=5.0))[0] == "full"  # a compliant grip enters
 
+
+
+def _two_point_depth(cfg: SceneConfig, tilt_deg: float) -> float:
+    """Tip depth (m) at which a rigid peg tilted ``tilt_deg`` spans the hole: bottom edge on one
+    wall, side on the rim opposite, ``(l + r sin t) tan t + 2 r cos t = D`` solved for ``l``."""
+    t, r = math.radians(tilt_deg), cfg.peg_radius
+    return (2 * cfg.hole_radius - 2 * r * math.cos(t)) / math.tan(t) - r * math.sin(t)
+
+
+@pytest.mark.parametrize("friction", [0.1, 1.0], ids=["mu-0.1", "mu-1"])
+def test_a_wedged_rigid_peg_stops_at_its_two_point_depth_across_the_friction_range(friction: float) -> None:
+    """Over the documented friction range (0.1 to 1) a rigid peg tilted past the jamming angle stops
+    where geometry says it spans the hole (within the contacts' penetration), not deeper: the jam
+    is the wedge's, whatever the friction (at 0 the contacts give way: see SceneConfig.friction)."""
+    tilt = 4.5
+    cfg = SceneConfig(peg_tilt_deg=tilt, friction=friction)
+    env = _env(tilt, friction=friction)
+    outcome, depth, force, _ = _push_down(env)
+    env.close()
+    spans = _two_point_depth(cfg, tilt)  # 8.9 mm
+    overlap = (depth - spans) * math.tan(math.radians(tilt))  # how far the peg is squeezed into the walls
+    assert outcome == "force_abort" and force > EnvConfig().outcomes.force_limit
+    assert depth < EnvConfig().outcomes.full_depth
+    assert overlap < 0.1e-3, (depth, spans)  # two contacts' penetration under the stop's 50 N
 
 # ------------------------------------------------------------------ force and torque growth
 TILTS = (0.0, 0.5, 1.0, 2.0, 3.0)

@@ -113,7 +113,8 @@ class TrainConfig:
     select: str = "horizon"
     """Checkpoint selection: ``horizon`` keeps the epoch with the best valid loss under the run's own
     K-step loss (eq. 2); ``one_step`` the best 1-step valid loss (eq. 1: how well the controller
-    fits the expert's executed action), the same for every K. Early stopping follows it too."""
+    fits the demonstrated action a_t, the expert's label, which a noise-injected collection did not
+    execute), the same for every K. Early stopping follows it too."""
     hidden: int = 256
     """Hidden width of the 2-layer head."""
     input_conditioning: str = "none"

@@ -51,7 +51,9 @@ class OutcomeThresholds:
     entry_depth: float = 0.001
     """Tip depth below the rim, inside the hole, that counts as having entered, m."""
     force_limit: float = 50.0
-    """Protective stop: contact force magnitude that aborts the episode, N (``inf`` disables it)."""
+    """Protective stop: contact force magnitude that aborts the episode, N (``inf`` disables it;
+    then outcomes past a few hundred newtons mean little: a compliant grip, ``tilt``, folds and the
+    encoders' tip leaves the true one by millimetres; at 50 N they agree within about 0.01 mm)."""
 
     def __post_init__(self) -> None:
         if not (0 < self.entry_depth < self.full_depth and math.isfinite(self.full_depth)):

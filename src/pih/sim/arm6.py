@@ -38,8 +38,11 @@ Servos: a position actuator per joint, stiffness :data:`JOINT_KP` (N*m/rad) scal
 joint-space inertia (armature included) at :func:`home_pose` (critically damped per joint).
 Cartesian stiffness at the tip that results (tests/test_arm6.py), at the workspace centre on the
 rim: 5.0 kN/m vertically with the tip free to slide (1 / C_zz, C = J K^-1 J^T), 6.2 N per mm
-pressed onto the platform's flat top (friction holds it laterally), and 6.4 to 8.3 kN/m on the
-diagonal of K; over the workspace's corners pressing gives 2.7 (stretched out) to 12.8 (near the
+pressed onto the platform's flat top, and 6.4 to 8.3 kN/m on the diagonal of K. Friction does not
+hold the pressed tip: held (friction 1) the arm pushes it radially outward with about 0.6 of the
+normal force, twice the default friction (0.3), so at the default a press slides the tip outward,
+at the Coulomb limit, about 0.4 mm per mm pressed at the centre (3.3 mm by the 50 N stop;
+tests/test_arm6.py); over the workspace's corners pressing gives 2.7 (stretched out) to 12.8 (near the
 base) N per mm. The ratios are chosen to decouple: the elbow (J3) is stiff and the shoulder (J2)
 and wrist pitch (J5) give the vertical and radial compliance, because a joint-space spring is a
 coupled Cartesian one (lateral lag while sliding adds normal force; with J3 soft the expert's

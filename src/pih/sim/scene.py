@@ -124,7 +124,11 @@ class SceneConfig:
     ring_segments: int = 24
     """Number of wall segments (sides of the N-gon) approximating the round hole, >= 12."""
     friction: float = 0.3
-    """Sliding friction coefficient between peg and platform (PLA on PLA; tested 0.1 to 1)."""
+    """Sliding friction coefficient between peg and platform (PLA on PLA; tested 0.1 to 1). Below
+    that range the two-point wedge of a tilted rigid peg leaks: the walls' contact normals are
+    horizontal, so friction carries most of the push, and without it the contacts give way (a peg
+    tilted 5 degrees, which fits only 8 mm deep, reaches full depth at 0 through ~0.2 mm of penetration
+    per wall; tests/test_tilt.py)."""
     solref_timeconst: float = 0.002
     """Contact stiffness time constant, s (>= 2 x timestep). The stiffest MuJoCo allows at 1 ms:
     a peg landing on the rim at the fastest set-point speed (40 mm/s) penetrates about 0.04 mm,

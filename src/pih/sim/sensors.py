@@ -4,7 +4,9 @@ MuJoCo's ``force``/``torque`` sensors on ``ft_site`` measure the wrench between 
 the end-effector body it is welded to (with a tilted peg or a compliant grip, between the gripper
 body that carries the site and the hand: the wrench the hand transmits to gripper and peg). Reading convention (checked by the tests): the wrench the
 flange exerts on the peg, in the sensor frame, whose axes are parallel to the base frame (the
-end effector does not rotate); torque about the flange point. At rest in free air it reads
+Cartesian robot's end effector does not rotate; on the 6-DoF arm, :mod:`pih.sim.arm6`, they turn
+with the tool, which tilts under contact by up to about 0.75 degrees at the 50 N stop, so about
+1 % of a reading lands on the other axes); torque about the flange point. At rest in free air it reads
 ``(0, 0, +m g)`` (the peg's weight, as an untared real sensor would); pressing the peg down onto
 the platform with N newtons lowers ``fz`` by N.
 
