@@ -79,6 +79,18 @@ def _nan_checkpoint(inputs: Inputs) -> str:
     return str(run)
 
 
+def _nan_forces(inputs: Inputs) -> str:
+    """A copy of the dataset with one F/T reading of a training demo NaN (a failed sensor read recorded)."""
+    import h5py
+
+    path = inputs.tmp / "nan-forces.hdf5"
+    shutil.copyfile(inputs.demos, path)
+    with h5py.File(path, "a") as f:
+        demo = f["mask/train"][0].decode()
+        f[f"data/{demo}/obs/ft"][3, 2] = np.nan
+    return str(path)
+
+
 def _train(data: str, *extra: str, controller: str = "resnet+ft") -> Callable[[Inputs], list[str]]:
     return lambda i: ["train", "--data", data.format(i=i), "--controller", controller, "--out", str(i.tmp / "run"),
                       "--encoder-weights", "random", "--epochs", "1", "--quiet", *extra]
@@ -139,6 +151,8 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "dataset-other-format-version": (_bad_data("wrong_version"), "format_version 2", None),
     "dataset-missing-key": (_bad_data("missing_key"), "misses key data/demo_1/obs/ft", None),
     "dataset-not-pih": (_bad_data("non_pih"), "not a pih demonstration file", None),
+    # it said "training diverged ... rerun with a lower --lr" (a review of bad reads, 2026-12-18)
+    "dataset-with-a-nan-force": (lambda i: _train(_nan_forces(i))(i), "obs/ft holds NaN or infinite values", None),
     # checkpoints
     "checkpoint-missing-eval": (lambda i: ["eval", "--checkpoint", str(i.tmp / "nope"), "--no-progress"],
                                 "does not exist", None),
@@ -163,6 +177,8 @@ CASES: dict[str, tuple[Callable[[Inputs], list[str]], str, dict | None]] = {
     "checkpoint-gives-nan-actions": (_eval(run=_nan_checkpoint), "non-finite action [nan, nan, nan] in episode 0",
                                      None),
     "checkpoint-gives-nan-actions-in-workers": (_eval(run=_nan_checkpoint, workers=2), "non-finite action", None),
+    "checkpoint-gives-nan-actions-export": (lambda i: ["export", "--checkpoint", _nan_checkpoint(i), "--out",
+                                                       str(i.tmp / "policy.onnx")], "gives non-finite actions", None),
     "env-config-missing": (lambda i: _eval("--env-config", str(i.tmp / "nowhere.json"))(i),
                            "nowhere.json does not exist", None),
     "env-config-not-an-object": (lambda i: _eval("--env-config", _file(i, "env.json", "[60, 60]"))(i),

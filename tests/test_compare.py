@@ -313,6 +313,7 @@ def test_each_side_is_reported_under_its_own_label(tmp_path: Path) -> None:
     ("mixed", "not one of each"),
     ("not a record", "is not a `pih eval --json` record"),
     ("missing", "does not exist"),
+    ("unknown outcome", "episode 0 has outcome 'success', not one of full, partial"),
 ])
 def test_unpaired_or_foreign_evaluation_records_are_one_line_and_exit_2(tmp_path: Path, capsys, case: str,
                                                                         message: str) -> None:
@@ -322,7 +323,8 @@ def test_unpaired_or_foreign_evaluation_records_are_one_line_and_exit_2(tmp_path
          "sides differ": lambda: _eval_file(tmp_path / "b.json", ["full"] * EPISODES),
          "mixed": lambda: str(_study(tmp_path / "study", {("1.1", "random", 0): [1] * EPISODES})),
          "not a record": lambda: str((tmp_path / "results.json").write_text('{"networks": []}') and tmp_path / "results.json"),
-         "missing": lambda: str(tmp_path / "nowhere.json")}[case]()
+         "missing": lambda: str(tmp_path / "nowhere.json"),
+         "unknown outcome": lambda: _eval_file(tmp_path / "b.json", ["success"] * EPISODES)}[case]()
     if case == "sides differ":
         a = f"{a},{a}"
     out = tmp_path / "kept.md"

@@ -353,6 +353,13 @@ def make_bad(kind: str, good: Path, folder: Path) -> Path:
     if kind == "truncated":
         os.truncate(path, path.stat().st_size * 2 // 3)
         return path
+    if kind == "damaged_header":  # bit rot in one group's object header: h5py raises KeyError opening it
+        with h5py.File(path, "r") as f:
+            address = h5py.h5o.get_info(f["data/demo_1/obs"].id).addr
+        with open(path, "r+b") as f:
+            f.seek(address)
+            f.write(b"\xff" * 16)
+        return path
     with h5py.File(path, "a") as f:
         if kind == "missing_key":
             del f["data/demo_1/obs/ft"]
@@ -361,6 +368,8 @@ def make_bad(kind: str, good: Path, folder: Path) -> Path:
         elif kind == "non_pih":
             for key in list(f.attrs):
                 del f.attrs[key]
+        elif kind == "text_num_samples":
+            f["data/demo_1"].attrs["num_samples"] = "many"
     return path
 
 
@@ -370,6 +379,8 @@ BAD = {
     "missing_key": "misses key data/demo_1/obs/ft",
     "wrong_version": "format_version 2",
     "non_pih": "not a pih demonstration file",
+    "damaged_header": "is corrupt or malformed (KeyError: ",
+    "text_num_samples": "is corrupt or malformed (ValueError: ",
 }
 
 

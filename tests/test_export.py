@@ -219,6 +219,21 @@ def test_both_policies_refuse_an_image_that_is_not_0_to_255_integers(loaded: dic
         np.testing.assert_array_equal(policy.select_action(as_list), policy.select_action(obs))
 
 
+def test_both_policies_refuse_forces_and_positions_that_are_not_finite(loaded: dict, recorded: dict) -> None:
+    """A NaN or infinite F/T or tip reading (a failed sensor read), or a float64 one beyond float32's
+    range, raises in the checkpoint and the exported file alike, naming the key and the batch row,
+    instead of returning a NaN set-point change; finite float64 readings act as their float32 values."""
+    obs = {k: v[:3] for k, v in recorded.items()}
+    for policy in loaded["resnet+ee+ft"]:
+        for key, value in (("ft", np.nan), ("ft", -np.inf), ("ee", np.inf), ("ft", 1e39)):
+            bad = {**obs, key: obs[key].astype(np.float64)}
+            bad[key][1, 0] = value
+            with pytest.raises(ValueError, match=rf"observation {key} must be finite.* in row\(s\) \[1\]"):
+                policy.select_actions(bad)
+        wide = {**obs, "ft": obs["ft"].astype(np.float64), "ee": obs["ee"].astype(np.float64)}
+        np.testing.assert_array_equal(policy.select_actions(wide), policy.select_actions(obs))
+
+
 def test_closed_loop_from_the_file_follows_the_checkpoint(trained: dict) -> None:
     from pih.evaluate import CheckpointSource, EvalSettings, evaluate
     from pih.export import OnnxSource

@@ -694,6 +694,16 @@ DISAGREE = {
                   "column observation.state has rows of [4] values, info.json says 3"),
     "frame size": (lambda r: _edit_info(r, lambda i: i["features"][WRIST].update(shape=[16, 16, 3])),
                    "video frames are (32, 32, 3), info.json says [16, 16, 3]"),
+    # these imported silently, or ended in a traceback (a review of bad reads, 2026-12-18)
+    "video span": (lambda r: _rewrite(r / EPISODES, _set(VIDEO_COLUMNS[2], lambda row: row[VIDEO_COLUMNS[2]] + 1 / FPS,
+                                                         episode=1)),
+                   "episode 1's video span 0.25..0.5 s is not its length 6 frames at 20 fps"),
+    "nan force": (lambda r: _rewrite(r / "data/chunk-000/file-000.parquet",
+                                     _set("observation.force", lambda row: [float("nan")] * 6 if row["frame_index"] == 2
+                                          else row["observation.force"], episode=3)),
+                  "episode 3 is not a valid demo (ft holds NaN or infinite values)"),
+    "data path": (lambda r: _edit_info(r, lambda i: i.update(data_path="data/{chunk}/{file_index}.parquet")),
+                  "episode 0's file does not follow from info.json's data_path 'data/{chunk}/{file_index}.parquet'"),
 }
 
 

@@ -267,6 +267,16 @@ def test_an_interrupted_attempt_with_another_key_starts_over(tmp_path: Path, rec
     assert recording_kind == [("a", False)]
 
 
+def test_a_done_marker_that_is_not_a_json_object_reruns_its_task(tmp_path: Path, recording_kind) -> None:
+    """A marker holding valid JSON that is not an object (an edited or foreign file) counts as no
+    marker: the task runs again, as for an unreadable one, instead of a traceback."""
+    _run(tmp_path, _graph())
+    tasks.Store(tmp_path).marker("c").write_text("[]")
+    recording_kind.clear()
+    p, _ = _run(tmp_path, _graph())
+    assert p.todo == ("c",) and recording_kind == [("c", False)]
+
+
 def test_a_torn_log_line_is_skipped(tmp_path: Path) -> None:
     store = tasks.Store(tmp_path)
     store.log("start", "a", "k")

@@ -41,7 +41,7 @@ import numpy as np
 
 from pih.errors import PihError
 from pih.policies.chunking import ChunkSpec
-from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec, image_array
+from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec, image_array, low_dim_array
 
 if TYPE_CHECKING:
     import onnxruntime as ort
@@ -94,8 +94,8 @@ def export(checkpoint: str | Path, out: str | Path, force: bool = False, opset: 
     """Write the controller of run folder ``checkpoint`` as one ONNX graph at ``out`` (atomically).
 
     The graph is checked with ``onnx.checker`` and run once with ONNX Runtime against PyTorch
-    on a few inputs. Raises :class:`PihError` when the checkpoint is missing or invalid, ``out``
-    exists and ``force`` is false, or ``out`` is a folder.
+    on a few inputs. Raises :class:`PihError` when the checkpoint is missing, invalid or gives
+    non-finite actions, ``out`` exists and ``force`` is false, or ``out`` is a folder.
     """
     from pih.io import output_path
     from pih.policies.policy import Policy
@@ -104,8 +104,11 @@ def export(checkpoint: str | Path, out: str | Path, force: bool = False, opset: 
     out = Path(out)
     _check_out(out, force)
     policy = Policy.load(checkpoint)
-    model_bytes = onnx_bytes(policy, opset)
     inputs = check_inputs(policy.spec, _image_shape(policy.env_config))
+    if not np.isfinite(policy.select_actions(inputs)).all():
+        raise PihError(f"checkpoint {checkpoint} gives non-finite actions on the check inputs; its weights are "
+                       "probably not finite (diverged): retrain it")
+    model_bytes = onnx_bytes(policy, opset)
     with output_path(out, force) as tmp:  # without force, never over a file another process wrote meanwhile
         tmp.write_bytes(model_bytes)
         diff = max_abs_diff(policy, OnnxPolicy(tmp), inputs)
@@ -347,7 +350,8 @@ class OnnxPolicy:
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
         uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required; an
-        image that is not integers 0 to 255 raises ``ValueError`` (:func:`~pih.policies.registry.image_array`).
+        image that is not integers 0 to 255, or an ``ft`` or ``ee`` that is not finite, raises
+        ``ValueError`` (:func:`~pih.policies.registry.image_array`, :func:`~pih.policies.registry.low_dim_array`).
         A chunked head gives chunks (B, H, 3)."""
         self._require(obs)
         arrays = {k: np.asarray(obs[k]) for k in self.keys}
@@ -361,7 +365,7 @@ class OnnxPolicy:
     def _run(self, arrays: dict[str, np.ndarray], batch: int) -> np.ndarray:
         feed = {}
         for key, arr in arrays.items():
-            arr = image_array(arr) if key == "image" else np.ascontiguousarray(arr, dtype=DTYPES[key])
+            arr = image_array(arr) if key == "image" else low_dim_array(key, arr)
             want = (batch, *(self._image_shape if key == "image" else (LOW_DIM_KEYS[key],)))
             if arr.shape != want:
                 raise ValueError(f"observation {key} has shape {arr.shape}, expected {want}")

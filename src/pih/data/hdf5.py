@@ -10,7 +10,8 @@ Layout (``docs/ARCHITECTURE.md``)::
     /mask/{train,valid,test}   (n,) bytes: names of successful demos, 60/20/20 by episode
 
 The reader opens files read-only and turns every problem (not HDF5, truncated, not a pih file,
-another format version, a missing key) into a one-line :class:`~pih.errors.PihError`.
+another format version, a missing key, damaged metadata, NaN or infinite values in an array it
+reads) into a one-line :class:`~pih.errors.PihError`.
 """
 
 from __future__ import annotations
@@ -237,9 +238,12 @@ class DemoFile:
 
     def _read(self, key: str) -> np.ndarray:
         try:
-            return self._f[key][()]
+            array = self._f[key][()]
         except (OSError, KeyError) as exc:
             raise PihError(f"dataset {self.path} is corrupt: cannot read {key} ({_first_line(exc)}); recollect it") from exc
+        if array.dtype.kind == "f" and not np.isfinite(array).all():  # training would only say it diverged
+            raise PihError(f"dataset {self.path} is corrupt: {key} holds NaN or infinite values; recollect it")
+        return array
 
 
 def open_demos(path: str | Path) -> DemoFile:
@@ -258,6 +262,13 @@ def open_demos(path: str | Path) -> DemoFile:
             if identity is not None and identity == file_identity(path):  # unchanged while it was walked
                 _VALIDATED.add(identity)
         return DemoFile(path, handle)
+    except PihError:
+        handle.close()
+        raise
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        handle.close()  # h5py's errors on damaged metadata, or attributes and masks of the wrong type
+        raise PihError(f"dataset {path} is corrupt or malformed ({type(exc).__name__}: {_first_line(exc)}); "
+                       "recollect it") from exc
     except BaseException:
         handle.close()
         raise

@@ -118,7 +118,8 @@ class Episode:
         return {key: getattr(self, key) for key in OPTIONAL_KEYS if getattr(self, key) is not None}
 
     def check(self) -> None:
-        """Raise ``ValueError`` if shapes, dtypes or labels are inconsistent."""
+        """Raise ``ValueError`` if shapes, dtypes or labels are inconsistent, or a float array holds NaN or
+        infinite values."""
         size = self.image.shape[1] if self.image.ndim == 4 else -1
         t = self.num_samples
         for key, (shape, dtype) in step_dtypes(size).items():
@@ -131,6 +132,9 @@ class Episode:
                 raise ValueError(f"{key} has shape {arr.shape} {arr.dtype}, expected {(t, *shape)} {dtype}")
         if t < 1:
             raise ValueError("an episode needs at least one step")
+        for key, arr in {**self.arrays(), **self.optional_arrays()}.items():
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                raise ValueError(f"{key} holds NaN or infinite values")
         if self.outcome not in OUTCOMES:
             raise ValueError(f"unknown outcome {self.outcome!r}")
         if np.any(self.phase >= len(PHASES)):

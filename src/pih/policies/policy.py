@@ -25,7 +25,7 @@ from pih.policies.chunking import ChunkSpec
 from pih.policies.controllers import ControllerNet, ControllerSpec, LOW_DIM_KEYS, PolicyModule
 from pih.policies.conditioning import check_conditioning
 from pih.policies.encoders import ImageEncoder
-from pih.policies.registry import image_array
+from pih.policies.registry import image_array, low_dim_array
 
 RUN_FORMAT = "pih-run"
 RUN_FORMAT_VERSION = 1
@@ -88,7 +88,8 @@ class Policy:
     def select_actions(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Actions (B, 3) float32, metres, for stacked observations: ``image`` (B, 60, 60, 3)
         uint8, ``ft`` (B, 6), ``ee`` (B, 3). Only the keys the controller reads are required; an
-        image that is not integers 0 to 255 raises ``ValueError`` (:func:`~pih.policies.registry.image_array`).
+        image that is not integers 0 to 255, or an ``ft`` or ``ee`` that is not finite, raises
+        ``ValueError`` (:func:`~pih.policies.registry.image_array`, :func:`~pih.policies.registry.low_dim_array`).
         A chunked head gives its chunks (B, H, 3) (executed by :mod:`pih.policies.chunking`)."""
         image, ft, ee = _to_tensors(obs, self.spec, self._image_shape())
         with torch.inference_mode():
@@ -173,7 +174,7 @@ def _to_tensors(obs: Mapping[str, np.ndarray], spec: ControllerSpec,
     out = []
     for key, dtype in (("image", np.uint8), ("ft", np.float32), ("ee", np.float32)):
         if key in spec.keys:
-            arr = image_array(obs[key]) if key == "image" else np.ascontiguousarray(obs[key], dtype=dtype)
+            arr = image_array(obs[key]) if key == "image" else low_dim_array(key, obs[key])
             if arr.shape != (batch, *shapes[key]):
                 raise ValueError(f"observation {key} has shape {arr.shape}, expected {(batch, *shapes[key])}")
         else:

@@ -36,6 +36,20 @@ def image_array(image: object) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
+def low_dim_array(key: str, value: object) -> np.ndarray:
+    """A policy's ``ft`` (N, N*m) or ``ee`` (m) input as a C-contiguous float32 array. A value that
+    is not finite in float32 (NaN, infinite, or beyond its range) raises ``ValueError``: the network
+    would turn it into a NaN action, which a robot driver may not check."""
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf, refused below
+        arr = np.ascontiguousarray(value, dtype=np.float32)
+    if not np.isfinite(arr).all():
+        rows = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)) if arr.ndim > 1 else []
+        where = f" in row(s) {rows[:5].tolist()}" if len(rows) else ""
+        raise ValueError(f"observation {key} must be finite, got NaN or infinite values{where} (a failed sensor "
+                         "read?); the policy would return a NaN action")
+    return arr
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """One row of the controller table.

@@ -85,6 +85,10 @@ def eval_record(doc: Any, path: Path) -> EvalRecord:
         raise PihError(f"{path}: an episode lacks its index or outcome ({exc})") from exc
     if not episodes:
         raise PihError(f"{path} holds no episodes")
+    unknown = next((e for e in episodes if e["outcome"] not in OUTCOMES), None)
+    if unknown is not None:  # it would count as a failure, silently
+        raise PihError(f"{path}: episode {unknown['episode']} has outcome {unknown['outcome']!r}, not one of "
+                       f"{', '.join(OUTCOMES)}")
     seed = doc.get("training_seed")
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
         raise PihError(f"{path}: training_seed {seed!r} is not an integer")

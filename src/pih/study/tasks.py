@@ -412,12 +412,13 @@ class Store:
         return self.folder / f"{safe_name(name)}.started.json"
 
     def read_marker(self, name: str) -> dict | None:
-        """The done marker of ``name``, or None when there is none (or it is unreadable)."""
+        """The done marker of ``name``, or None when there is none (or it is unreadable, or not a JSON object)."""
         path = self.marker(name)
         try:
-            return json.loads(path.read_text()) if path.is_file() else None
+            marker = json.loads(path.read_text()) if path.is_file() else None
         except (OSError, json.JSONDecodeError):
             return None
+        return marker if isinstance(marker, dict) else None
 
     def is_done(self, task: Task, key: str) -> bool:
         """Finished with this key, and its output still there."""

@@ -87,14 +87,23 @@ class LeRobotSource:
 
     def data_path(self, row: dict[str, Any]) -> Path:
         """The data parquet file that holds episode ``row`` (a row of the episodes parquet)."""
-        return self.root / str(self.info["data_path"]).format(
-            chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+        return self._file("data_path", row, "data/chunk_index", "data/file_index")
 
     def video_path(self, row: dict[str, Any]) -> Path:
         """The MP4 file that holds episode ``row``'s wrist frames."""
-        return self.root / str(self.info["video_path"]).format(
-            video_key=self.image_key, chunk_index=int(row[L.video_column(self.image_key, "chunk_index")]),
-            file_index=int(row[L.video_column(self.image_key, "file_index")]))
+        return self._file("video_path", row, L.video_column(self.image_key, "chunk_index"),
+                          L.video_column(self.image_key, "file_index"), video_key=self.image_key)
+
+    def _file(self, template: str, row: dict[str, Any], chunk: str, file: str, **fields: str) -> Path:
+        """info.json's path ``template`` filled in for episode ``row``; a template or index it cannot
+        take (an unknown field, a null index) is a one-line :class:`PihError`."""
+        try:
+            return self.root / str(self.info[template]).format(chunk_index=int(row[chunk]), file_index=int(row[file]),
+                                                               **fields)
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise PihError(f"LeRobot dataset {self.root}: episode {row.get('episode_index')}'s file does not follow "
+                           f"from info.json's {template} {self.info[template]!r} and its {chunk!r}, {file!r} "
+                           f"({type(exc).__name__}: {exc})") from exc
 
 
 @dataclass(frozen=True)
@@ -270,9 +279,20 @@ def read_episodes(source: LeRobotSource) -> Iterator[tuple[str, Episode, str | N
         for row, name in zip(source.episodes, names):
             frames = data.rows(row)
             length = int(row["length"])
-            start = float(row[L.video_column(source.image_key, "from_timestamp")])
+            start = _video_start(source, row, length)
             image = video.frames(source.video_path(row), start, length, source.fps)
             yield name, _episode(source, row, frames, image), _split(source, row)
+
+
+def _video_start(source: LeRobotSource, row: dict[str, Any], length: int) -> float:
+    """Episode ``row``'s ``from_timestamp`` (s), once its video span (to - from) holds its ``length``
+    frames at the dataset's fps to within half a frame; else its frames would be shifted, partly
+    another episode's (a one-line :class:`PihError`)."""
+    start, end = (float(row[L.video_column(source.image_key, f)]) for f in ("from_timestamp", "to_timestamp"))
+    if not abs(end - start - length / source.fps) < 0.5 / source.fps:  # NaN too
+        raise PihError(f"LeRobot dataset {source.root}: episode {row['episode_index']}'s video span "
+                       f"{start:g}..{end:g} s is not its length {length} frames at {source.fps} fps")
+    return start
 
 
 def _episode(source: LeRobotSource, row: dict[str, Any], frames: pa.Table, image: np.ndarray) -> Episode:
