@@ -370,6 +370,10 @@ def make_bad(kind: str, good: Path, folder: Path) -> Path:
                 del f.attrs[key]
         elif kind == "text_num_samples":
             f["data/demo_1"].attrs["num_samples"] = "many"
+        elif kind == "shared_split":  # the first training demo listed in the test mask too
+            test = list(f["mask/test"][()]) + [f["mask/train"][0]]
+            del f["mask/test"]
+            f["mask/test"] = np.array(test, dtype="S16")
     return path
 
 
@@ -381,6 +385,7 @@ BAD = {
     "non_pih": "not a pih demonstration file",
     "damaged_header": "is corrupt or malformed (KeyError: ",
     "text_num_samples": "is corrupt or malformed (ValueError: ",
+    "shared_split": "is listed in mask/train and mask/test; the splits must not share a demo",
 }
 
 

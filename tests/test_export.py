@@ -10,6 +10,7 @@ the refusals, and roll both out closed loop.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -385,6 +386,30 @@ def test_onnx_policy_refuses_a_newer_format(trained: dict, tmp_path: Path) -> No
     with pytest.raises(PihError, match="newer"):
         OnnxPolicy(newer)
     assert json.loads(props["inputs"]) == ["ee"]
+
+
+def test_onnx_policy_refuses_metadata_that_disagrees_with_its_graph(trained: dict, tmp_path: Path) -> None:
+    """A file whose metadata lacks the controller's name (what `pih eval` records), or whose env config
+    gives another image size than the graph's input, is a one-line PihError when it is opened (they
+    were a KeyError in `pih eval --onnx` and ONNX Runtime's InvalidArgument at the first action)."""
+    import onnx
+
+    from pih.export import OnnxPolicy
+
+    model = onnx.load(str(trained["onnx"]["resnet+ft-feat"]))
+    props = {p.key: p.value for p in model.metadata_props}
+    env = json.loads(props["env_config"])
+    env["scene"]["image_size"] = 64
+    for name, changed, message in (
+            ("nameless", {k: v for k, v in props.items() if k != "controller_name"}, "malformed pih metadata"),
+            ("resized", {**props, "env_config": json.dumps(env)}, "the graph's image input is [60, 60, 3] per row "
+                                                                   "and its metadata's env config says [64, 64, 3]")):
+        del model.metadata_props[:]
+        onnx.helper.set_model_props(model, changed)
+        path = tmp_path / f"{name}.onnx"
+        onnx.save(model, str(path))
+        with pytest.raises(PihError, match=re.escape(message)):
+            OnnxPolicy(path)
 
 
 def test_the_onnx_policy_runs_without_torch(trained: dict) -> None:

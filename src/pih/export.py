@@ -323,6 +323,10 @@ class OnnxPolicy:
         if set(self.keys) != set(self.spec.keys):
             raise PihError(f"{self.path}: graph inputs {list(self.keys)} differ from the controller's keys {list(self.spec.keys)}")
         self._image_shape = _image_shape(self.env_config)
+        graph_image = next((list(i.shape[1:]) for i in self._session.get_inputs() if i.name == "image"), None)
+        if graph_image is not None and graph_image != list(self._image_shape):
+            raise PihError(f"{self.path}: the graph's image input is {graph_image} per row and its metadata's "
+                           f"env config says {list(self._image_shape)}; export it again")
         self.chunking: ChunkSpec = _read_chunking(self.metadata, self._session, self.path)
         """The head's chunk and its execution (metadata ``chunking``; absent: a chunk of 1)."""
         self.precision: str = str(self.metadata.get("precision", "fp32"))
@@ -416,6 +420,8 @@ def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
         if version > EXPORT_FORMAT_VERSION:
             raise ValueError(f"format_version {version} is newer than this pih ({EXPORT_FORMAT_VERSION})")
         decoded = {k: json.loads(props[k]) for k in ("controller", "goal_independent", "inputs", "env_config", "provenance")}
+        if "controller_name" not in props:  # the name `pih eval` records
+            raise KeyError("controller_name")
         if CHUNK_KEY in props:  # a chunked head's file only
             decoded[CHUNK_KEY] = json.loads(props[CHUNK_KEY])
         if not isinstance(decoded["env_config"], dict):

@@ -345,9 +345,15 @@ def _validate(path: Path, f: h5py.File) -> None:
     for name, group in f["data"].items():
         _validate_demo(path, name, group, image_size)
         names.add(name)
+    seen: dict[str, str] = {}
     for split in SPLITS:
-        missing = [n.decode() for n in f[f"mask/{split}"][()] if n.decode() not in names]
-        _require(path, [f"data/{n} (listed in mask/{split})" for n in missing])
+        listed = [n.decode() for n in f[f"mask/{split}"][()]]
+        _require(path, [f"data/{n} (listed in mask/{split})" for n in listed if n not in names])
+        for n in listed:  # a demo in two splits would be trained on and then tested on
+            if n in seen:
+                raise PihError(f"dataset {path}: {n} is listed in mask/{seen[n]} and mask/{split}; the splits must "
+                               "not share a demo")
+            seen[n] = split
 
 
 def _validate_demo(path: Path, name: str, group: Any, image_size: int) -> None:
