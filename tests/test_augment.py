@@ -275,8 +275,9 @@ def test_the_default_leaves_runs_as_they_were(real_demos: Path, tmp_path: Path,
 @pytest.mark.parametrize("setting, message", [
     ({"augment": "crop"}, "augment must be one of none, shift, not 'crop'"),
     ({"augment_copies": 0}, "augment copies must be >= 1"),
-    ({"augment_pad": -1}, "augment pad must be 0 to 30 pixels"),
-    ({"augment_pad": 31}, "augment pad must be 0 to 30 pixels"),
+    ({"augment_pad": -1}, "augment pad must be 1 to 30 pixels"),
+    ({"augment_pad": 31}, "augment pad must be 1 to 30 pixels"),
+    ({"augment_pad": 0}, "augment pad 0 shifts nothing"),  # every copy the clean image: a remedy doing nothing
 ])
 def test_bad_settings_are_refused(real_demos: Path, tmp_path: Path, setting: dict, message: str) -> None:
     with pytest.raises(PihError, match=message):

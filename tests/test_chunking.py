@@ -268,3 +268,41 @@ def test_checkpoint_and_onnx_file_execute_the_chunk_identically(chunked: dict, n
         np.testing.assert_allclose(a["ee"], b["ee"], rtol=0, atol=TOLERANCE)
     commanded = np.array(torch_record["episodes"][0]["trace"]["commanded"])
     assert np.ptp(commanded, axis=0).max() > 1e-3, "actions barely vary: the comparison would prove nothing"
+
+
+def test_closed_loop_executes_acts_ensemble_of_the_networks_own_chunks(chunked: dict) -> None:
+    """Two episodes in lockstep through the evaluation loop: the action executed at step t is, by
+    hand, sum_i w_i chunk_{t-n+1+i}[n-1-i] over the n = min(t+1, H) chunks the network (reloaded,
+    eager) predicts from that episode's observations, w_i = exp(-0.5 i) normalised, oldest first."""
+    from pih.evaluate import run_chunk
+
+    run, _ = chunked["ensemble"]
+    source, net = CheckpointSource(run), Policy.load(run)
+    inner, seen = source.load(), []
+
+    class Recorder:
+        keys = inner.keys
+
+        def reset(self, episode, obs, info):
+            inner.reset(episode, obs, info)
+
+        def act(self, obs, episodes):
+            actions = inner.act(obs, episodes)
+            seen.append((list(episodes), {k: np.array(v) for k, v in obs.items()}, actions.copy()))
+            return actions
+
+    settings = EvalSettings(episodes=2, hole="fixed", seed=3, batch=2, max_steps=7)
+    run_chunk(Recorder(), source.env_config(), [0, 1], settings)
+    chunks: dict[int, list[np.ndarray]] = {0: [], 1: []}
+    newest_first = []
+    for episodes, obs, actions in seen:
+        predicted = net.select_actions(obs)  # (B, 3, 3), independent of the executor
+        for row, e in enumerate(episodes):
+            chunks[e].append(predicted[row].astype(np.float64))
+            t, n = len(chunks[e]) - 1, min(len(chunks[e]), 3)
+            w = np.exp(-0.5 * np.arange(n))
+            want = sum(w[i] * chunks[e][t - n + 1 + i][n - 1 - i] for i in range(n)) / w.sum()
+            np.testing.assert_allclose(actions[row], want, rtol=0, atol=1e-7, err_msg=f"episode {e} step {t}")
+            newest_first.append(np.abs(actions[row] - predicted[row, 0]).max())
+    assert len(chunks[0]) == len(chunks[1]) == 7
+    assert max(newest_first) > 1e-5, "ensemble equals the newest chunk's first action: the check would prove nothing"

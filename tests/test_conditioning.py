@@ -116,3 +116,17 @@ def test_the_default_keeps_the_papers_recipe_and_its_configs(real_demos: Path, t
     assert Policy.load(run).module.net.clips is None
     with pytest.raises(PihError, match="input conditioning"):
         TrainConfig(data=real_demos, controller="resnet+ft", out=tmp_path / "x", input_conditioning="tanh")
+
+
+@pytest.mark.parametrize("command", ["train", "dagger"])
+def test_clip_for_a_controller_without_ft_or_ee_is_one_line_and_writes_nothing(
+        command: str, real_demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Vision only reads no input to clamp, so the option would train the same network: refused in
+    one line with exit status 2 (README: an option that does nothing is an error), nothing written."""
+    out = tmp_path / "run"
+    code = main([command, "--data", str(real_demos), "--controller", "resnet", "--out", str(out),
+                 "--input-conditioning", "clip", "--encoder-weights", "random", "--epochs", "1", "--quiet",
+                 *(["--rounds", "1", "--episodes", "1", "--workers", "1"] if command == "dagger" else [])])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "resnet reads neither" in err[0], err
+    assert not out.exists()

@@ -129,7 +129,7 @@ class TrainConfig:
     augment_copies: int = DEFAULT_COPIES
     """Shifted copies of the train split whose features are cached (frozen encoder only)."""
     augment_pad: int = DEFAULT_PAD
-    """Largest shift of ``augment``, pixels per axis (0 to 30; DrQ's 4)."""
+    """Largest shift of ``augment``, pixels per axis (1 to 30; DrQ's 4; 0 shifts nothing and is refused)."""
     chunk: int = 1
     """Action chunking (ACT-style): the head predicts the next ``chunk`` actions from o_t, trained on
     the demonstration's next ``chunk`` labels (masked past its end); 1: the paper's one-action head.
@@ -171,7 +171,9 @@ class TrainConfig:
              f"input conditioning must be one of {', '.join(INPUT_CONDITIONING)}"),
             (self.augment in AUGMENTATIONS, f"augment must be one of {', '.join(AUGMENTATIONS)}, not {self.augment!r}"),
             (self.augment_copies >= 1, f"augment copies must be >= 1, not {self.augment_copies}"),
-            (0 <= self.augment_pad <= MAX_PAD, f"augment pad must be 0 to {MAX_PAD} pixels, not {self.augment_pad}"),
+            (0 <= self.augment_pad <= MAX_PAD, f"augment pad must be 1 to {MAX_PAD} pixels, not {self.augment_pad}"),
+            (self.augment == "none" or self.augment_pad != 0,
+             f"augment pad 0 shifts nothing (every copy is the clean image); give 1 to {MAX_PAD} pixels"),
             *self._chunk_checks(),
             (not (self.resume and self.force), "use either resume or force, not both"),
         ]

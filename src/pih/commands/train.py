@@ -83,7 +83,7 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
                         f"costs one feature pass over the training images; needs --augment shift "
                         f"(default: {DEFAULTS['augment_copies']})")
     p.add_argument("--augment-pad", type=int, metavar="P",
-                   help=f"largest shift in pixels, 0 to 30; needs --augment shift (default: {DEFAULTS['augment_pad']})")
+                   help=f"largest shift in pixels, 1 to 30; needs --augment shift (default: {DEFAULTS['augment_pad']})")
     p.add_argument("--chunk", type=int, metavar="H",
                    help="action chunking (ACT-style): the head predicts the next H actions from one observation, "
                         "trained on the demonstration's next H labels (masked past its end); refused with "
@@ -114,6 +114,14 @@ def config_from_args(args: argparse.Namespace) -> "TrainConfig":
         from pih.errors import PihError
 
         raise PihError("--augment-copies and --augment-pad need --augment shift (without it nothing is shifted)")
+    if given.get("input_conditioning") == "clip":
+        from pih.errors import PihError
+        from pih.policies.registry import get_controller
+
+        spec = get_controller(args.controller)
+        if not (spec.raw or spec.features):  # (a study's clip row for it is that network, bit for bit)
+            raise PihError(f"--input-conditioning clip clamps the F/T and tip inputs, and {spec.name} reads neither "
+                           "(it would train the same network); drop it or choose a controller that reads ft or ee")
     return TrainConfig(data=args.data, controller=args.controller, out=args.out,
                        finetune=getattr(args, "finetune", False), resume=getattr(args, "resume", False),
                        force=getattr(args, "force", False), encoder_store=args.encoder_store, **given)

@@ -1,4 +1,5 @@
-"""Image augmentation for training: random shift (DrQ; robomimic's ``CropRandomizer``).
+"""Image augmentation for training: random shift (DrQ's; robomimic's ``CropRandomizer`` is another
+scheme, a smaller random crop without padding and the centre crop at evaluation).
 
 A random shift pads a wrist image by ``pad`` pixels on every side, replicating the edge pixels,
 and crops a window of the original size back out at an offset drawn uniformly from
