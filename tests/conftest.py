@@ -3,6 +3,7 @@ real collection serves every test about behaviour on real demonstrations."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -93,7 +94,7 @@ class KindCalls(list):
 @pytest.fixture()
 def recording_kind():
     """A study task kind, ``"record"``, that writes its inputs' text and then its own name and a
-    ``;`` to its output, or, for a task without an output, to the file its ``cache_file`` param
+    ``;`` to its output (as ``{"text": ...}`` to a ``.json`` one), or, for a task without an output, to the file its ``cache_file`` param
     names (a global cache file, like the features'). It returns ``{"value": params["v"]}`` (with
     ``"path"``, the file written, for a task without an output) and records each call in the
     :class:`KindCalls` it yields."""
@@ -106,7 +107,8 @@ def recording_kind():
         inputs = "".join(Path(p).read_text() for p in ctx.run.inputs.values())
         target = ctx.out if ctx.run.task.output else Path(ctx.params["cache_file"])
         target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(inputs + ctx.run.task.name + ";")
+        text = inputs + ctx.run.task.name + ";"
+        target.write_text(json.dumps({"text": text}) if target.suffix == ".json" else text)
         result = {"value": ctx.params.get("v")}
         return result if ctx.run.task.output else {**result, "path": str(target)}
 

@@ -277,6 +277,21 @@ def test_a_done_marker_that_is_not_a_json_object_reruns_its_task(tmp_path: Path,
     assert p.todo == ("c",) and recording_kind == [("c", False)]
 
 
+@pytest.mark.parametrize("damage", ['{"episodes": [', "", "[]"])
+def test_a_damaged_json_output_reruns_its_task(tmp_path: Path, recording_kind, damage: str) -> None:
+    """A finished task whose ``.json`` output (an evaluation record) was truncated, emptied or
+    replaced by JSON that is no object counts as not done: a rerun computes it again (and nothing
+    else), where the report had stopped on it, asking for a file no command rewrites."""
+    g = _graph()
+    g.add(tasks.Task("e", "record", {"v": 5}, ("b",), output="out/e.json"))
+    _run(tmp_path, g)
+    (tmp_path / "out/e.json").write_text(damage)
+    recording_kind.clear()
+    p, _ = _run(tmp_path, g)
+    assert p.todo == ("e",) and recording_kind == [("e", False)]
+    assert json.loads((tmp_path / "out/e.json").read_text()) == {"text": "a;b;e;"}
+
+
 def test_a_torn_log_line_is_skipped(tmp_path: Path) -> None:
     store = tasks.Store(tmp_path)
     store.log("start", "a", "k")

@@ -428,9 +428,17 @@ class Store:
         return self.output_exists(task, marker)
 
     def output_exists(self, task: Task, marker: Mapping[str, Any]) -> bool:
-        """Whether the task's output (its folder, or the path its result names) is still there."""
+        """Whether the task's output (its folder, or the path its result names) is still there; an
+        output named ``*.json`` (an evaluation record) must also hold a JSON object, so a damaged
+        one (truncated, emptied, edited) makes its task run again instead of stopping the report."""
         if task.output:
-            return (self.root / task.output).exists()
+            path = self.root / task.output
+            if path.suffix == ".json" and path.is_file():
+                try:
+                    return isinstance(json.loads(path.read_bytes()), dict)
+                except (OSError, ValueError):
+                    return False
+            return path.exists()
         path = (marker.get("result") or {}).get("path")
         return path is None or Path(path).exists()
 
