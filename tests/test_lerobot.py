@@ -692,6 +692,9 @@ DISAGREE = {
     "row width": (lambda r: _rewrite(r / "data/chunk-000/file-000.parquet",
                                      _set("observation.state", [0.0] * 4)),
                   "column observation.state has rows of [4] values, info.json says 3"),
+    "pih block": (lambda r: _edit_info(r, lambda i: i.update(pih=["not", "pih's"])), "'pih' block is not pih's"),
+    "pih seed": (lambda r: _edit_info(r, lambda i: i.update(pih={"source": {"attrs": {
+        "pih_format": "pih-demos", "seed": "zero"}}})), "pih.source.attrs.seed is 'zero', not an integer"),
     "frame size": (lambda r: _edit_info(r, lambda i: i["features"][WRIST].update(shape=[16, 16, 3])),
                    "video frames are (32, 32, 3), info.json says [16, 16, 3]"),
     # these imported silently, or ended in a traceback (a review of bad reads, 2026-12-18)

@@ -459,6 +459,13 @@ def test_policy_load_errors(tmp_path: Path) -> None:
     (bad / "config.json").write_text(json.dumps({"format": "pih-run", "format_version": 1, "controller": {}}))
     with pytest.raises(PihError, match="not a valid pih checkpoint config"):
         Policy.load(bad)
+    from pih.policies.registry import get_controller
+
+    spec = get_controller("eef").to_dict()
+    (bad / "config.json").write_text(json.dumps({"format": "pih-run", "format_version": 1, "controller": spec,
+                                                 "architecture": {"hidden": -3}, "env_config": {}}))
+    with pytest.raises(PihError, match=r"not a valid pih checkpoint config \(ValueError: architecture.hidden is -3"):
+        Policy.load(bad)  # was torch's RuntimeError from building a layer of -3 units
 
 
 def test_cli_trains_and_prints_one_summary_line(demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -127,6 +127,8 @@ def _parse_config(config: object, run_dir: Path) -> tuple[ControllerSpec, int, s
             raise ValueError(f"format_version {config['format_version']} is newer than this pih ({RUN_FORMAT_VERSION})")
         spec = ControllerSpec.from_dict(config["controller"])
         hidden = int(config["architecture"]["hidden"])
+        if hidden < 1:
+            raise ValueError(f"architecture.hidden is {hidden}, not a width >= 1")
         conditioning = check_conditioning(str(config["architecture"].get("input_conditioning", "none")))
         chunking = ChunkSpec.from_dict(config.get("chunking"))  # absent before chunking: a chunk of 1
         if not isinstance(config["env_config"], dict):

@@ -42,7 +42,7 @@ from pih.data.lerobot.video import TOLERANCE_S, VideoReader
 from pih.data.schema import SPLITS, Episode, demo_index, demo_name
 from pih.envs.outcomes import OUTCOMES
 from pih.envs.peg_in_hole import PHASES, EnvConfig
-from pih.errors import PihError
+from pih.errors import PihError, is_integer
 from pih.io import new_file_path, remove_stale
 
 FLOAT_DTYPES = ("float32", "float64", "float16")
@@ -163,6 +163,11 @@ def _load_info(root: Path) -> dict[str, Any]:
         raise PihError(f"LeRobot dataset {root}: {L.INFO_PATH} is not readable JSON ({exc})") from exc
     if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
         raise PihError(f"LeRobot dataset {root}: {L.INFO_PATH} has no features")
+    block = info.get(L.PIH_INFO)
+    if block is not None and not (isinstance(block, dict) and isinstance(block.get("source") or {}, dict)
+                                  and isinstance((block.get("source") or {}).get("attrs") or {}, dict)):
+        raise PihError(f"LeRobot dataset {root}: {L.INFO_PATH}'s {L.PIH_INFO!r} block is not pih's (an object "
+                       "whose source.attrs is an object); remove it to import the dataset as one pih did not write")
     version = info.get("codebase_version")
     if version != L.CODEBASE_VERSION:
         raise PihError(f"LeRobot dataset {root} has codebase_version {version!r}; pih reads {L.CODEBASE_VERSION} "
@@ -462,6 +467,9 @@ def _root_attrs(source: LeRobotSource, seed: int) -> dict[str, Any]:
                  else v
                  for k, v in given.items()}
         attrs["episodes"] = len(source.episodes)  # LeRobot may have appended episodes since pih wrote it
+        if not is_integer(attrs.get("seed")):
+            raise PihError(f"LeRobot dataset {source.root}: {L.INFO_PATH}'s pih.source.attrs.seed is "
+                           f"{attrs.get('seed')!r}, not an integer")
     else:
         attrs = root_attrs(seed, len(source.episodes), "unknown", _env_config(source.image_size), {})
     origin = {"format": "lerobot", "codebase_version": source.info["codebase_version"],
