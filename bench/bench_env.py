@@ -14,6 +14,9 @@ from common import Figure, best_rate
 
 EPISODES = 8
 
+RANDOMISED_FRAME_MS = 2.0
+"""Target for a domain-randomised wrist frame (the ``visual`` conditions' per-frame cost), ms."""
+
 
 def _expert_episodes(env: gym.Env) -> list[tuple[int, np.ndarray]]:
     """Seeds and action sequences of a few expert episodes (the workload of collection)."""
@@ -147,5 +150,8 @@ def _render_ms(randomized: bool = False) -> Figure:
 
     rate = best_rate(render)
     cam.close()
-    name = "render 60x60 wrist frame, domain randomised" if randomized else "render 60x60 wrist frame"
-    return Figure(name, 1e3 / rate, "ms/frame")
+    ms = 1e3 / rate
+    if randomized:  # the visual conditions' target: a randomised frame costs under 2 ms
+        return Figure("render 60x60 wrist frame, domain randomised", ms, "ms/frame", f"< {RANDOMISED_FRAME_MS:g}",
+                      ms < RANDOMISED_FRAME_MS)
+    return Figure("render 60x60 wrist frame", ms, "ms/frame")

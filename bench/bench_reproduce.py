@@ -34,6 +34,17 @@ TARGET_MINUTES = {("paper", False): 8.0, ("paper", True): 1.0, ("thorough", Fals
 """Wall-time targets by (preset, rerun): cold paper <= 8 min, a warm rerun after a code-free change
 <= 1 min (``PIH_BENCH_WARM=1 PIH_BENCH_OUT=<a finished study>``: every task cached, the report
 alone), cold thorough <= 45 min (second round)."""
+
+
+def _target(preset: str, warm: bool, given_out: bool) -> float | None:
+    """The wall-time target (min) a run is judged by: a cold one in a fresh folder against the cold
+    target, a warm one in a given (finished) folder against the rerun's; any other mix (a warm cache
+    in a fresh folder, a cold cache in a given one) runs work neither target describes: None."""
+    if warm != given_out:
+        return None
+    return TARGET_MINUTES.get((preset, warm))
+
+
 SIZE_TARGET_MB = {"paper": 150}
 """Study folder size target (lean artefacts): a ``paper`` folder <= 150 MB."""
 SAMPLE_S = 0.5
@@ -108,7 +119,9 @@ def run() -> list[Figure]:
         raise RuntimeError(f"pih reproduce --preset {PRESET} exited with status {code}")
     minutes = seconds / 60
     cache = "warm cache (the user's)" if WARM else "cold cache (a fresh PIH_CACHE_DIR: encoder pre-training and features included)"
-    bound = TARGET_MINUTES.get((PRESET, WARM and OUT is not None))
+    if OUT is not None:
+        cache += f"; in {OUT}, whose finished tasks are reused"
+    bound = _target(PRESET, WARM, OUT is not None)
     target = f"<= {bound:.0f}" if bound is not None else ""
     return [
         Figure(f"reproduce --preset {PRESET}{' (warm)' if WARM else ''}, wall time", minutes, "min", target,

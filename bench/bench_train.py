@@ -1,15 +1,15 @@
 """Training speed: samples/s on cached image features, and images/s fine-tuning end to end.
 
 - A real run (``pih.train.train``) on a small collected file (``REAL_DEMOS`` expert demos,
-  ``random`` encoder, ``REAL_EPOCHS`` epochs) gives samples/s of the whole loop (train epoch,
-  valid pass, per-epoch checkpoint) and the recorded steps per demonstration.
+  ``random`` encoder, ``REAL_EPOCHS`` epochs) gives samples/s of its epochs (train epoch and valid
+  pass, the run's own ``train_seconds``: its per-epoch checkpoint writes are not in it) and the
+  recorded steps per demonstration.
 - The same loop (``pih.train.train_epoch`` + ``pih.train.evaluate`` on splits normalised once,
   :func:`pih.train.with_net_inputs`, with the run's optimizer, :func:`pih.train.make_optimizer`) on synthetic tensors the size
   of the paper's 1000-demo file (features (N, 512), F/T, tip, actions; demos of the measured
   length, split 60/20/20) times one controller at full size: seconds per epoch, and
   the paper preset's epochs (the most; early stopping ends sooner) epochs against the 60 s target. Both
-  K = 1 and K = 3 (with an EEf rollout) are timed. Per-epoch checkpoint writes are not in the
-  synthetic figure (the real run includes them).
+  K = 1 and K = 3 (with an EEf rollout) are timed. Per-epoch checkpoint writes are in neither figure.
 - Fine-tuning: the whole :class:`~pih.policies.controllers.PolicyModule` (ResNet18 included)
   trained on uint8 images, batch ``FINETUNE_BATCH``, a few Adam steps after a warm-up.
 """
@@ -140,7 +140,8 @@ def cached_figures() -> list[Figure]:
         real_rate, steps_per_demo, summary = real_run(Path(tmp))
     figures = [Figure("training, real run on cached features", real_rate, "train samples/s",
                       note=f"{CONTROLLER}, {REAL_DEMOS} demos ({summary['samples']['train']} train samples), "
-                           f"{summary['epochs_run']} epochs incl. valid pass and checkpoints, 1 torch thread")]
+                           f"{summary['epochs_run']} epochs incl. valid pass, not the checkpoint writes, "
+                           f"1 torch thread")]
     steps = max(1, round(steps_per_demo))
     rate = matmul_flops_per_second()
     for horizon in (1, 3):
@@ -156,8 +157,8 @@ def cached_figures() -> list[Figure]:
                    f"features, 1 torch thread"),
             Figure(f"one controller K={horizon}, ratio to its FLOP bound", seconds / bound, "x",
                    note=f"FLOP bound {bound * MAX_EPOCHS:.1f} s for {MAX_EPOCHS} epochs: the epoch's matmul FLOPs "
-                        f"(forward, weight and input gradients of every linear layer, the EEf rollout, the valid "
-                        f"pass) at this core's fp32 rate for the head's own shape, {rate / 1e9:.0f} GFLOP/s"),
+                        f"(forward, weight gradients, the input gradients the step computes, the EEf rollout, the "
+                        f"valid pass) at this core's fp32 rate for the head's own shape, {rate / 1e9:.0f} GFLOP/s"),
         ]
     return figures
 
@@ -178,9 +179,11 @@ def matmul_flops_per_second(repeats: int = 50) -> float:
 def epoch_flops(n_train: int, horizon: int) -> float:
     """Matmul FLOPs of one epoch of :data:`CONTROLLER` (train + valid pass) at ``horizon``: per train
     sample the forward (2 per weight), the weight gradient (2 per weight) and the input gradient of
-    every layer whose input needs one (2 per weight; not the first layer of the feature MLP), plus
-    K - 1 EEf forwards and input gradients; per valid sample the forward (twice at K > 1: the
-    K-step and the 1-step loss)."""
+    every layer whose input needs one (2 per weight; not the first layer of the feature MLP, whose
+    input is data, and in the head's first layer only the feature MLP's columns: the frozen image
+    features get none, :mod:`pih.policies.concat_linear`), plus K - 1 EEf forwards and input
+    gradients; per valid sample one forward (:func:`pih.train.evaluate_windows`: the K-step and
+    the 1-step loss share it) and K - 1 EEf forwards."""
     from pih.data.splits import split_sizes
     from pih.policies.controllers import build_net, get_controller
 
@@ -190,10 +193,13 @@ def epoch_flops(n_train: int, horizon: int) -> float:
     net, eef = build_net(get_controller(CONTROLLER), seed=0), build_net(get_controller("eef"), seed=0)
     w, w_eef = weights(net), weights(eef)
     first_feature_layer = net.feature_mlp[0].in_features * net.feature_mlp[0].out_features if net.feature_mlp else 0
-    train = 2 * sum(w) * 3 - 2 * first_feature_layer + (horizon - 1) * 2 * sum(w_eef) * 2
+    trained_columns = net.feature_mlp[-2].out_features if net.feature_mlp else 0
+    frozen_head_inputs = net.head[0].out_features * (net.head[0].in_features - trained_columns)
+    input_gradient = sum(w) - first_feature_layer - frozen_head_inputs
+    train = 2 * sum(w) * 2 + 2 * input_gradient + (horizon - 1) * 2 * sum(w_eef) * 2
     _, n_valid_demos, _ = split_sizes(PAPER_DEMOS)
     n_valid = n_train * n_valid_demos // split_sizes(PAPER_DEMOS)[0]
-    valid = 2 * sum(w) * (2 if horizon > 1 else 1) + (horizon - 1) * 2 * sum(w_eef)
+    valid = 2 * sum(w) + (horizon - 1) * 2 * sum(w_eef)
     return n_train * train + n_valid * valid
 
 

@@ -161,3 +161,39 @@ def test_a_landing_impact_needs_the_stop() -> None:
     e = _episode("force_abort", 6, contact_from=5, stop=True)
     del e["protective_stop"]
     assert failure_mode(e) == "landing_impact"
+
+
+def test_a_peg_that_entered_before_it_first_touched_is_judged_inside_the_hole() -> None:
+    """Dropped in clean, first touch the wall 2.9 mm down, stop 3 steps later: it never hit the
+    platform, so no landing impact; against the wall it jammed, near the axis it is partial."""
+    depth = [0.0] * 11 + [0.8, 2.9, 4.3, 5.5, 6.3]
+    force = [0.0] * 11 + [6, 14, 25, 36, 48]
+    for lateral, mode in ((0.36, "jammed"), (0.1, "partial")):
+        e = _episode("force_abort", 15, contact_from=12, depth=depth, lateral=[5.0] * 11 + [lateral] * 5, force=force,
+                     stop=True)
+        assert failure_mode(e) == mode, lateral
+
+
+def test_real_push_against_the_wall_after_a_clean_entry_is_jammed() -> None:
+    """A policy that lowers a centred peg into the hole untouched, then pushes it sideways (2 mm a
+    step) against the wall, trips the stop a few steps after the first contact: jammed."""
+    from pih.evaluate import EvalSettings, StatelessPolicy, run_chunk
+    from pih.sim.scene import SceneConfig
+
+    from pih.envs.peg_in_hole import EnvConfig
+
+    rim = SceneConfig().platform_height
+
+    def push_when_in(obs: dict) -> np.ndarray:
+        action = np.tile([0.0, 0.0, -0.002], (len(obs["ee"]), 1))
+        action[obs["ee"][:, 2] < rim - 0.001, 0] = 0.002
+        return action
+
+    settings = EvalSettings(episodes=1, hole="fixed", seed=0, batch=1, max_steps=40, peg_offset=(0.0, 0.0), trace="all")
+    record = run_chunk(StatelessPolicy(push_when_in, keys=("ft", "ee")), EnvConfig(), [0], settings)[0].to_dict()
+    trace = record["trace"]
+    first = trace["contact"].index(1)
+    assert record["protective_stop"] and record["paper_outcome"] == "partial"
+    assert trace["depth"][first] > T.entry_depth and record["steps"] - first <= T.landing_steps  # the case in point
+    assert trace["lateral_error"][-1] >= T.jam_lateral
+    assert failure_mode(record) == "jammed"

@@ -6,7 +6,8 @@ in mm, forces in N, row ``t`` after step ``t``), unit-tested on constructed trac
 
 - ``stalled``: never touched the platform (hovered, or never descended, until the step limit).
 - ``landing_impact``: the protective stop tripped within ``landing_steps`` control steps of the
-  first contact (the peg hit the platform too fast).
+  first contact, made before the peg entered the hole (it hit the platform too fast; one already
+  deeper than ``entry_depth`` when it first touched met the wall inside and is judged below).
 - ``jammed``: entered the hole (deeper than ``entry_depth``), then stopped with the tip at least
   ``jam_lateral`` off the axis (against the wall: the radial gap is half the clearance) while the
   contact force rose over the last ``window`` steps, or the stop tripped, before full depth.
@@ -78,10 +79,11 @@ def failure_mode(episode: Mapping[str, Any], t: FailureThresholds = FailureThres
     first = int(np.argmax(contact))
     last = len(contact) - 1
     stop = bool(episode.get("protective_stop", episode["outcome"] == "force_abort"))
-    if stop and last - first <= t.landing_steps:
+    depth = _column(trace, "depth")
+    if stop and last - first <= t.landing_steps and depth[first] <= t.entry_depth:
         return "landing_impact"
     lateral = _column(trace, "lateral_error")
-    if _column(trace, "depth").max() > t.entry_depth:
+    if depth.max() > t.entry_depth:
         force = _column(trace, "contact_force")
         rising = force[-1] > force[max(0, last - t.window)]
         return "jammed" if (stop or rising) and lateral[-1] >= t.jam_lateral else "partial"

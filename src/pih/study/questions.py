@@ -184,7 +184,7 @@ def confounder_questions(variants: Sequence[str], controllers: Sequence[str]) ->
         for i in subs:
             ks = (2, 3) if variant == "select-1step" else HORIZONS
             qs.append(Question(f"confounder {variant}", f"x.{i}: study's networks vs {variant}",
-                               "the study's choice (sim encoder / K-step selection) changes full insertion",
+                               "the study's choice (sim encoder / K-step selection) beats the variant",
                                tuple((Side(_sub(i, k)), Side(_in(variant, _sub(i, k)))) for k in ks), scope="confounder"))
     return qs
 
