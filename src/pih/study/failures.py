@@ -18,8 +18,11 @@ in mm, forces in N, row ``t`` after step ``t``), unit-tested on constructed trac
 - ``pushed_misaligned``: never entered; at the end the set-point sits at least ``blocked`` below
   the tip (descent blocked by the surface, the servo pressing) with the tip more than half the
   clearance off the axis.
-- ``stalled`` again for a peg that touched, never entered, and neither drifted nor pressed (it
-  hovered on the surface until the step limit).
+- ``stalled`` again for the rest of the pegs that touched and never entered, neither drifting nor
+  pressing down off the axis: one that hovered on the surface until the step limit, one pushed
+  sideways (or up) until the stop tripped, and, under ``tilt`` and ``real``, one pressed on the
+  rim while its trace read it aligned (the trace's tip is the encoders', which miss the compliant
+  grip's bend, 0.5 to 1 mm there).
 
 Full insertions are ``full``. The thresholds are :class:`FailureThresholds`; the defaults are
 the scene's (0.7 mm clearance, 1 mm entry depth) and a few control steps.
