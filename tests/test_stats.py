@@ -61,16 +61,18 @@ def test_interval_covers_the_true_difference_about_95_percent_of_the_time() -> N
     assert 0.85 <= hits / trials <= 0.995
 
 
-def test_the_interval_is_the_2_5_and_97_5_percentiles_of_the_two_stage_resamples() -> None:
+def test_the_interval_is_the_2_5_and_97_5_percentiles_of_the_two_way_resamples() -> None:
     """The bootstrap written out by hand for one small study: seeds drawn with replacement, then
-    for each drawn seed its initial conditions with replacement, from the documented stream."""
+    initial conditions with replacement, one draw for every seed, from the documented stream; a
+    resample is the drawn seeds' mean plus the drawn conditions' mean, less the overall mean."""
     a, b = _outcomes(0.7, (3, 12), 3), _outcomes(0.4, (3, 12), 4)
     resamples = 400
     rng = np.random.default_rng(stats.BOOTSTRAP_SEED)
     seeds = rng.integers(0, 3, size=(resamples, 3))
-    conditions = rng.integers(0, 12, size=(resamples, 3, 12))
+    conditions = rng.integers(0, 12, size=(resamples, 12))
     diff = a - b
-    means = np.array([np.mean([diff[seeds[r, j], conditions[r, j]] for j in range(3)]) for r in range(resamples)])
+    means = np.array([np.mean([diff[j].mean() for j in seeds[r]]) + np.mean([diff[:, i].mean() for i in conditions[r]])
+                      - diff.mean() for r in range(resamples)])
     effect, low, high = stats.paired_bootstrap(a, b, resamples)
     assert effect == pytest.approx(100.0 * diff.mean())
     assert (low, high) == pytest.approx(tuple(100.0 * np.percentile(means, [2.5, 97.5])))
@@ -88,8 +90,34 @@ def test_pooled_pairs_are_resampled_together_by_initial_condition() -> None:
     assert apart.high - apart.low < 0.7 * (one.high - one.low)  # what treating them as independent would claim
 
 
+def test_seeds_that_repeat_one_seed_do_not_narrow_the_interval() -> None:
+    """Every seed faces the same initial conditions: three seeds with one seed's outcomes carry that
+    seed's information only, so their interval is the one-seed interval (a bootstrap over the
+    conditions), not the one of 3 x N independent conditions (about 1/sqrt(3) as wide)."""
+    a, b = _outcomes(0.7, (1, 50), 7), _outcomes(0.4, (1, 50), 8)
+    one = stats.paired_effect(a, b, resamples=4000)
+    copies = stats.paired_effect(np.tile(a, (3, 1)), np.tile(b, (3, 1)), resamples=4000)
+    assert copies.effect == pytest.approx(one.effect)
+    assert copies.high - copies.low == pytest.approx(one.high - one.low, rel=0.1)
+    apart = stats.paired_effect(a.reshape(1, 50).repeat(3, axis=0).reshape(1, 150), np.tile(b, 3), resamples=4000)
+    assert apart.high - apart.low < 0.7 * (copies.high - copies.low)  # what counting them as 150 would claim
+
+
+def test_interval_covers_a_per_condition_effect_that_every_seed_shares() -> None:
+    """Coverage when outcomes are decided by the initial condition (as for the vision-only rows,
+    whose seeds agree on 94 % of them): each condition is, for all 3 seeds alike, a-only with
+    probability 0.3, b-only 0.2, else a tie, so the true effect is 30 - 20 = 10 points."""
+    hits, trials = 0, 150
+    for t in range(trials):
+        kind = np.random.default_rng(300 + t).choice(3, size=50, p=[0.3, 0.2, 0.5])  # a only, b only, tie
+        a, b = np.tile((kind == 0).astype(float), (3, 1)), np.tile((kind == 1).astype(float), (3, 1))
+        e = stats.paired_effect(a, b, resamples=1000)
+        hits += e.low <= 10.0 <= e.high
+    assert hits / trials >= 0.88  # nominal 95 %; conditions drawn per seed, as if independent, cover about 75 %
+
+
 def test_seed_variation_widens_the_interval() -> None:
-    """Seeds that disagree (one network much better than the others) widen the two-stage interval
+    """Seeds that disagree (one network much better than the others) widen the two-way interval
     beyond the one of seeds that agree, at the same mean effect."""
     n = 60
     agree_a = np.tile((np.arange(n) < 42).astype(float), (3, 1))  # 70 % every seed

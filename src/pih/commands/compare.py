@@ -13,7 +13,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "compare", help="pair two finished studies' (or two policies') evaluations and report what changed (B - A)",
         description="Read two study folders' results.json, pair every (network, protocol, training seed, episode) "
                     "they share from the same initial conditions, and print the paired change B - A in full "
-                    "insertion points per row and pooled (two-stage bootstrap interval, McNemar's exact test), the "
+                    "insertion points per row and pooled (two-way bootstrap interval, McNemar's exact test), the "
                     "1-step test losses and how each study's verdicts on the paper's questions moved. Given "
                     "`pih eval --json` records instead (one per training seed, comma-separated; paired by the "
                     "training seed each names, else in the order given), pair them episode by episode: an int8 "

@@ -4,7 +4,7 @@ A study evaluates every network from the same initial conditions (:mod:`pih.eval
 episode ``i`` from the evaluation seed), so two studies with the same evaluation settings pair up
 cell by cell: (network, protocol, training seed, episode). A change of training (``--epochs``,
 another optimiser, reduced precision) or of the code in between then shows as a paired
-difference ``B - A`` in full-insertion points with the two-stage bootstrap interval and McNemar's
+difference ``B - A`` in full-insertion points with the two-way bootstrap interval and McNemar's
 exact test of :mod:`pih.study.stats`, per row and pooled, beside each study's verdicts on the
 paper's questions and how they moved (:func:`pih.study.sweep.movement`).
 

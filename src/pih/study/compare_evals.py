@@ -4,8 +4,8 @@
 the episode's index, so two evaluations with the same seed and episode count start every
 insertion from the same initial condition: the fp32 and int8 files of one checkpoint, or a
 checkpoint and its exported file. Each side may be several records (one per training seed): the
-two-stage bootstrap of :mod:`pih.study.stats` then resamples the seeds and, within them, the
-initial conditions, as the study's questions do.
+two-way bootstrap of :mod:`pih.study.stats` then resamples the seeds and, apart from them, the
+initial conditions they share, as the study's questions do.
 
 Records pair by their ``training_seed`` where every record of both sides has one (each seed once
 per side, the same seeds on both; the order given is then free), else in the order given, and a
@@ -192,7 +192,7 @@ def evaluations_markdown(c: EvalComparison) -> str:
     out = ["# Evaluation B against evaluation A (B - A, paired)", "", f"- A: {_names(c.a)}", f"- B: {_names(c.b)}", "",
            f"{e.n} paired insertions ({e.seeds} record pair(s) x {e.initial_conditions} initial conditions): "
            f"A {e.b_full:.1f} %, B {e.a_full:.1f} %, **B - A {e.effect:+.1f}** [{e.low:+.1f}, {e.high:+.1f}] points, "
-           "two-stage bootstrap (record pairs, then initial conditions), 95 % "
+           "two-way bootstrap (record pairs, and the initial conditions they share), 95 % "
            f"(B only {e.a_only}, A only {e.b_only}; McNemar p = {e.p_exact:.2g}).", "",
            "| Side | " + " | ".join(f"{o} %" for o in OUTCOMES) + " |", "|---|" + "---|" * len(OUTCOMES)]
     for side, percent in (("A", c.outcomes_a), ("B", c.outcomes_b)):

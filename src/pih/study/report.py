@@ -446,8 +446,8 @@ def default_notes(episodes: int, seeds: int) -> list[str]:
         "surface, stalled.",
         "Every network faces the same initial conditions relative to the hole, in every protocol (one evaluation "
         "seed; the start and the hole come from separate streams), so rows are paired comparisons: the paired "
-        "table gives the effects with a two-stage cluster bootstrap interval over (training seed, initial "
-        "condition) and McNemar's exact test; verdict: supported / contradicted when the interval excludes 0.",
+        "table gives the effects with a two-way cluster bootstrap interval over training seeds and the "
+        "initial conditions they share, and McNemar's exact test (cells as if independent); verdict: supported / contradicted when the interval excludes 0.",
     ]
 
 

@@ -547,8 +547,8 @@ def build_page(page: Page) -> str:
         "entered and stopped short, touch = touched without entering (no contact added).</p>"
         f"{table2(page.rows, page.clips)}"
         '<h2 id="s-answers">The paper\'s questions: paired effects, intervals, verdicts</h2>'
-        '<p class="hint">a − b in full-insertion points; 95 % two-stage cluster bootstrap interval (training seeds, '
-        "then initial conditions); verdict supported / contradicted when the interval excludes 0 on the claim's "
+        '<p class="hint">a − b in full-insertion points; 95 % two-way cluster bootstrap interval (training seeds, and '
+        "the initial conditions they share); verdict supported / contradicted when the interval excludes 0 on the claim's "
         "side or the other, else undecided.</p>"
         f"{answers_table(page.answers)}"
         f'<h2 id="s-pooled">Pooled rates beside the paper\'s mean of rows</h2>{comparisons_table(page.comparisons)}'

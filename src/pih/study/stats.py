@@ -13,13 +13,16 @@ against the same seven at K = 1) as ``(P, S, N)``.
 Effect: the mean paired difference ``a - b`` in full-insertion points (percent), over pairs, seeds
 and initial conditions.
 
-Interval: a two-stage cluster bootstrap (:func:`paired_bootstrap`): resample the training seeds
-with replacement, then the initial conditions with replacement, and take the mean difference of
-every pair at the drawn (seed, initial condition) cells; the 2.5 and 97.5 percentiles of
-:data:`RESAMPLES` such means. Resampling whole seeds puts the seed-to-seed variation of training
-in the interval (with one seed it reduces to a bootstrap over initial conditions); resampling an
-initial condition for all pairs at once keeps the correlation between the pairs of a pooled
-comparison. The resampling stream is seeded, so a report is reproducible.
+Interval: a two-way cluster bootstrap (:func:`paired_bootstrap`) of the crossed design: every
+seed faces the same initial conditions, so a condition that one side fails under every seed is one
+condition, not S independent ones. Resample the training seeds with replacement and, apart from
+them, the initial conditions with replacement; a resample's mean difference is the mean of the
+drawn seeds' mean differences plus the mean of the drawn conditions' mean differences (over every
+seed and pair), less the overall mean; the 2.5 and 97.5 percentiles of :data:`RESAMPLES` such
+means. Resampling whole seeds puts the seed-to-seed variation of training in the interval (with one
+seed it reduces to a bootstrap over initial conditions); resampling an initial condition for all
+seeds and pairs at once keeps both its correlation across seeds and the one between the pairs of a
+pooled comparison. The resampling stream is seeded, so a report is reproducible.
 
 Exact test beside it: McNemar's exact test (:func:`mcnemar_exact`) on the discordant (seed,
 initial condition, pair) cells, a two-sided binomial test with p = 1/2; it treats cells as
@@ -96,8 +99,8 @@ class PairedEffect:
         return {"effect": self.effect, "ci95": [self.low, self.high], "pairs": self.pairs, "seeds": self.seeds,
                 "initial_conditions": self.initial_conditions, "n": self.n, "a_full": self.a_full,
                 "b_full": self.b_full, "a_only": self.a_only, "b_only": self.b_only, "p_exact": self.p_exact,
-                "interval": "two-stage cluster bootstrap (seeds, then initial conditions), percentile, "
-                            f"{RESAMPLES} resamples", "exact_test": "McNemar exact, two-sided"}
+                "interval": "two-way cluster bootstrap (seeds; initial conditions shared by the seeds), "
+                            f"percentile, {RESAMPLES} resamples", "exact_test": "McNemar exact, two-sided"}
 
 
 def _as_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -114,7 +117,7 @@ def _as_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def paired_bootstrap(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES,
                      seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
-    """Mean paired difference ``a - b`` (points) and its 95 % two-stage bootstrap interval.
+    """Mean paired difference ``a - b`` (points) and its 95 % two-way (seed, initial condition) bootstrap interval.
 
     ``a``, ``b``: 0/1 outcomes ``(P, S, N)`` or ``(S, N)`` (pairs, training seeds, initial
     conditions); see the module docstring for the resampling.
@@ -124,8 +127,9 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES,
     _, s, n = a.shape
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, s, size=(resamples, s))
-    conditions = rng.integers(0, n, size=(resamples, s, n))
-    means = diff[seeds[:, :, None], conditions].mean(axis=(1, 2))
+    conditions = rng.integers(0, n, size=(resamples, n))  # one draw for every seed: they share the conditions
+    by_seed, by_condition = diff.mean(axis=1), diff.mean(axis=0)
+    means = by_seed[seeds].mean(axis=1) + by_condition[conditions].mean(axis=1) - diff.mean()
     low, high = np.percentile(means, [2.5, 97.5])
     return 100.0 * float(diff.mean()), 100.0 * float(low), 100.0 * float(high)
 

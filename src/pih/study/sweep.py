@@ -217,7 +217,7 @@ def sweep_markdown(results: Sequence[ConditionResult], questions: Sequence[dict]
         cells = [_cell(c.rows[nid]) if nid in c.rows else "" for c in results]
         who = "scripted expert (reference)" if nid == "expert" else CONTROLLER_NAMES[int(nid.split(".")[1])]
         lines.append(f"| {nid} | {who} | " + " | ".join(cells) + " |")
-    lines += ["", f"The paper's pooled questions (a - b in full-insertion points, 95 % two-stage bootstrap interval; "
+    lines += ["", f"The paper's pooled questions (a - b in full-insertion points, 95 % two-way bootstrap interval; "
                   f"verdict; move against {names[0]}).", "",
               "| question | claim | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for q in questions:
