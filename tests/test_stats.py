@@ -78,6 +78,22 @@ def test_the_interval_is_the_2_5_and_97_5_percentiles_of_the_two_way_resamples()
     assert (low, high) == pytest.approx(tuple(100.0 * np.percentile(means, [2.5, 97.5])))
 
 
+def test_with_one_seed_the_interval_is_the_bootstrap_over_conditions_to_the_last_bit() -> None:
+    """One training seed (`paper`): the interval is the percentile bootstrap over the initial
+    conditions from the documented stream, bit for bit, so the printed digits are the ones it gives
+    (README: the `paper` tables are unchanged by the two-way bootstrap), not off by a last-ulp tie."""
+    a, b = _outcomes(0.6, (4, 1, 20), 11), _outcomes(0.4, (4, 1, 20), 12)
+    resamples = 400
+    rng = np.random.default_rng(stats.BOOTSTRAP_SEED)
+    rng.integers(0, 1, size=(resamples, 1))  # the seed draw: every resample takes the one seed
+    conditions = rng.integers(0, 20, size=(resamples, 20))
+    means = (a - b).mean(axis=0)[0][conditions].mean(axis=1)
+    expected = tuple(100.0 * float(x) for x in np.percentile(means, [2.5, 97.5]))
+    _, low, high = stats.paired_bootstrap(a, b, resamples)
+    assert (low, high) == expected
+    assert f"{low:+.1f} {high:+.1f}" == f"{expected[0]:+.1f} {expected[1]:+.1f}"
+
+
 def test_pooled_pairs_are_resampled_together_by_initial_condition() -> None:
     """The pairs of a pooled question share the study's initial conditions: one draw takes a
     condition for every pair at once. P copies of one pair therefore give that pair's interval,

@@ -129,7 +129,8 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES,
     seeds = rng.integers(0, s, size=(resamples, s))
     conditions = rng.integers(0, n, size=(resamples, n))  # one draw for every seed: they share the conditions
     by_seed, by_condition = diff.mean(axis=1), diff.mean(axis=0)
-    means = by_seed[seeds].mean(axis=1) + by_condition[conditions].mean(axis=1) - diff.mean()
+    seed_shift = by_seed - by_seed.mean()  # exactly 0 with one seed: the conditions' bootstrap alone, bit for bit
+    means = by_condition[conditions].mean(axis=1) + seed_shift[seeds].mean(axis=1)
     low, high = np.percentile(means, [2.5, 97.5])
     return 100.0 * float(diff.mean()), 100.0 * float(low), 100.0 * float(high)
 
