@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import pih.train as train_mod
 from pih.cli import main
 from pih.data import augment, features
 from pih.data.demos import open_demos
+from pih.data.hdf5 import content_hash
 from pih.errors import PihError
 from pih.policies.encoders import resolve_encoder_weights
 from pih.policies.policy import Policy
@@ -134,10 +136,30 @@ def test_copies_are_the_train_split_shifted_encoded_once_and_reused(real_demos: 
     assert len(computed) == 2 and torch.equal(more[0][first], copies[0][first]), "more copies reuse the fewer"
     with torch.no_grad():
         expected = encoder(torch.from_numpy(augment.random_shift(
-            images, pad, augment.copy_rng(fingerprint, 1, pad, int(first.removeprefix("demo_"))))))
+            images, pad, augment.copy_rng(content_hash(real_demos), 1, pad, int(first.removeprefix("demo_"))))))
     torch.testing.assert_close(more[1][first], expected, rtol=1e-4, atol=1e-5)
     assert not torch.equal(more[0][first], more[1][first]) and not torch.equal(more[0][first], clean[first])
     assert clean_file.read_bytes() == clean_bytes, "the clean entry is untouched"
+
+
+def test_copies_depend_on_the_demonstrations_not_on_the_files_provenance(real_demos: Path, tmp_path: Path) -> None:
+    """Two files of the same demonstrations (same ``content_hash``) whose bytes differ only in a root
+    provenance attribute (here the git commit, as a collection at another commit writes; a LeRobot
+    import's folder is another) get the same shifted copies, so ``--augment shift`` trains the same
+    network from either."""
+    import h5py
+
+    other = tmp_path / "demos.hdf5"
+    shutil.copyfile(real_demos, other)
+    with h5py.File(other, "r+") as f:
+        f.attrs["git_commit"] = "0" * 40
+    assert content_hash(other) == content_hash(real_demos)
+    assert features.dataset_fingerprint(other) != features.dataset_fingerprint(real_demos)
+    weights, pad = resolve_encoder_weights("random"), 2
+    encoder = weights.build()
+    ours, theirs = (features.augmented_image_features(p, weights, 1, pad, encoder, progress=False)[0]
+                    for p in (real_demos, other))
+    assert sorted(ours) == sorted(theirs) and all(torch.equal(ours[k], theirs[k]) for k in ours)
 
 
 def test_training_draws_versions_of_the_train_split_and_evaluates_on_clean_features(real_demos: Path,

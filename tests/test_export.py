@@ -188,6 +188,22 @@ def test_with_source_date_epoch_two_exports_are_the_same_bytes(trained: dict, tm
     assert not (tmp_path / "c.onnx").exists()
 
 
+@pytest.mark.parametrize("given", ["99999999999999999999", "253402300800", "\u00b2", "9" * 5000],
+                         ids=["20 digits", "year 10000", "superscript two", "5000 digits"])
+def test_a_source_date_epoch_past_year_9999_or_of_other_digits_is_refused(given: str,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A ``$SOURCE_DATE_EPOCH`` beyond 9999-12-31T23:59:59Z (more than ISO 8601's four-digit year, or
+    than the platform's time_t) or written in non-ASCII digits ('²' is a digit to ``str.isdigit``) is a
+    PihError (one line, exit status 2), not a traceback; the last second of 9999 is still a time."""
+    from pih.export import exported_at
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", given)
+    with pytest.raises(PihError, match="SOURCE_DATE_EPOCH must be whole seconds since 1970"):
+        exported_at()
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", str(253402300800 - 1))  # 2932897 days of 86400 s to 10000-01-01
+    assert exported_at() == "9999-12-31T23:59:59+0000"
+
+
 def test_dynamic_batch_gives_the_same_rows(trained: dict, recorded: dict) -> None:
     from pih.export import OnnxPolicy
 

@@ -199,18 +199,25 @@ def units(chunk: int) -> str:
     return f"{inputs}{arrow}action float32 m base frame chunk of the next {chunk} actions (B,{chunk},3)"
 
 
+_LAST_EPOCH = 253402300799
+"""9999-12-31T23:59:59Z: the last second with ISO 8601's four-digit year (and within a 64-bit time_t)."""
+
+
 def exported_at() -> str:
     """The export's time, ISO 8601 with its UTC offset: now, local time; or ``$SOURCE_DATE_EPOCH``
     (whole seconds since 1970, UTC) where it is set, so that two exports of one checkpoint are the
-    same bytes (the reproducible-builds convention); :class:`PihError` when it is not such a number."""
+    same bytes (the reproducible-builds convention); :class:`PihError` when it is not such a number
+    (ASCII digits, at most :data:`_LAST_EPOCH`)."""
     import os
 
     given = os.environ.get("SOURCE_DATE_EPOCH")
     if given is None:
         return time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    if not given.strip().isdigit():
-        raise PihError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970 (UTC), got {given!r}")
-    return time.strftime("%Y-%m-%dT%H:%M:%S+0000", time.gmtime(int(given)))
+    text = given.strip()
+    if not (text.isascii() and text.isdigit() and len(text) <= 12) or int(text) > _LAST_EPOCH:
+        raise PihError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970 (UTC), got {given!r} "
+                       "(ASCII digits, at most 253402300799: 9999-12-31T23:59:59Z)")
+    return time.strftime("%Y-%m-%dT%H:%M:%S+0000", time.gmtime(int(text)))
 
 
 def metadata(policy: "Policy") -> dict[str, str]:

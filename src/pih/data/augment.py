@@ -12,7 +12,7 @@ Two users (:mod:`pih.train`, ``pih train --augment shift``):
 
 - a frozen encoder sees augmented images once: :func:`pih.data.features.augmented_image_features`
   caches ``copies`` shifted copies of the train split's images as features, copy ``c`` of demo
-  ``i`` shifted by :func:`random_shift` under :func:`copy_rng` (dataset fingerprint, ``c``,
+  ``i`` shifted by :func:`random_shift` under :func:`copy_rng` (the file's content hash, ``c``,
   ``pad``, ``i``), so the copies are the same for every run and seed and shared between them;
 - a fine-tuned encoder sees a fresh shift per batch: :func:`random_shift_torch` on the batch,
   its offsets drawn from the training run's own torch generator.
@@ -77,8 +77,9 @@ def random_shift_torch(images: torch.Tensor, pad: int, generator: torch.Generato
     return images[batch[:, None, None], rows[:, :, None], cols[:, None, :]]
 
 
-def copy_rng(fingerprint: str, copy: int, pad: int, demo: int) -> np.random.Generator:
+def copy_rng(content: str, copy: int, pad: int, demo: int) -> np.random.Generator:
     """The stream that shifts demo ``demo``'s images in cached copy ``copy`` (0-based) of the
-    file with SHA-256 ``fingerprint`` (hex) at ``pad``: independent of the training seed, of the
-    other demos and of how the images are batched, so a cached copy is reproducible."""
-    return np.random.default_rng(np.random.SeedSequence([_STREAM_TAG, int(fingerprint, 16), copy, pad, demo]))
+    file whose :func:`~pih.data.hdf5.content_hash` is ``content`` (hex) at ``pad``: independent of
+    the training seed, of the other demos, of how the images are batched and of the file's
+    provenance attributes (git commit, import folder), so a cached copy is reproducible."""
+    return np.random.default_rng(np.random.SeedSequence([_STREAM_TAG, int(content, 16), copy, pad, demo]))

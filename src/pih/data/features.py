@@ -29,7 +29,7 @@ import torch
 
 from pih.data import augment
 from pih.data.demos import DemoFile, SplitArrays, open_demos
-from pih.data.hdf5 import file_identity
+from pih.data.hdf5 import content_hash, file_identity
 from pih.data.schema import SPLITS, demo_index
 from pih.errors import PihError
 from pih.io import locked, remove_stale, write_safetensors
@@ -157,9 +157,10 @@ def extended_image_features(base: Path, path: Path, weights: EncoderWeights, enc
 
 def augmented_feature_cache_path(fingerprint: str, weights: EncoderWeights, pad: int, copy: int) -> Path:
     """Where copy ``copy`` (0-based) of the train split's features, shifted by up to ``pad``
-    pixels, is cached: the clean entry's name with ``-shift<pad>-copy<copy>``."""
+    pixels, is cached: the clean entry's name with ``-shift<pad>-copy<copy>-v2`` (v2: shifted under
+    the content hash's stream; the file-bytes-keyed copies before it are never read)."""
     clean = feature_cache_path(fingerprint, weights)
-    return clean.with_name(f"{clean.stem}-shift{pad}-copy{copy}{clean.suffix}")
+    return clean.with_name(f"{clean.stem}-shift{pad}-copy{copy}-v2{clean.suffix}")
 
 
 def augmented_image_features(path: Path, weights: EncoderWeights, copies: int, pad: int,
@@ -170,8 +171,9 @@ def augmented_image_features(path: Path, weights: EncoderWeights, copies: int, p
     demo's images, keyed by demo name, one dict per copy.
 
     Copy ``c`` of demo ``i`` is :func:`pih.data.augment.random_shift` of its images (pad ``pad``)
-    under :func:`pih.data.augment.copy_rng` (fingerprint, ``c``, ``pad``, ``i``): the same for
-    every run and training seed. Each copy is its own cache entry
+    under :func:`pih.data.augment.copy_rng` (:func:`~pih.data.hdf5.content_hash`, ``c``, ``pad``,
+    ``i``): the same for every run and training seed, and for every file of these demonstrations
+    (provenance such as the git commit or an import's folder does not count). Each copy is its own cache entry
     (:func:`augmented_feature_cache_path`), read when present, else computed like
     :func:`image_features` (lock, atomic write; ``encoder`` built from ``weights`` once when None).
     Only the train split: evaluation sees clean features.
@@ -181,14 +183,15 @@ def augmented_image_features(path: Path, weights: EncoderWeights, copies: int, p
     with open_demos(path) as demos:
         names = demos.split("train")
         image_shape = tuple(demos.array(names[0], "image").shape[1:])
-    built: list[tuple[ImageEncoder, InferenceFn]] = []  # traced once, on the first copy computed
+    built: list[tuple[ImageEncoder, InferenceFn, str]] = []  # traced and hashed once, on the first copy computed
 
     def compute(copy: int) -> dict[str, torch.Tensor]:
         if not built:
             module = encoder or weights.build()
-            built.append((module, inference_encoder(module, image_shape)[0]))
-        return compute_image_features(path, built[0][0], progress, batch_size, names=names,
-                                      transform=_shifted(fingerprint, copy, pad), inference=built[0][1],
+            built.append((module, inference_encoder(module, image_shape)[0], content_hash(path)))
+        module, inference, content = built[0]
+        return compute_image_features(path, module, progress, batch_size, names=names,
+                                      transform=_shifted(content, copy, pad), inference=inference,
                                       desc=f"image features, shifted copy {copy + 1}/{copies}")
 
     def info(copy: int) -> dict:
@@ -199,10 +202,10 @@ def augmented_image_features(path: Path, weights: EncoderWeights, copies: int, p
                              lambda c=c: compute(c), lambda c=c: info(c), threads) for c in range(copies)]
 
 
-def _shifted(fingerprint: str, copy: int, pad: int) -> "ImageTransform":
+def _shifted(content: str, copy: int, pad: int) -> "ImageTransform":
     """The transform of copy ``copy``: each demo's images randomly shifted under its own stream."""
     def transform(name: str, images: np.ndarray) -> np.ndarray:
-        return augment.random_shift(images, pad, augment.copy_rng(fingerprint, copy, pad, demo_index(name)))
+        return augment.random_shift(images, pad, augment.copy_rng(content, copy, pad, demo_index(name)))
     return transform
 
 
