@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads; registers the env)
+import copy
 import json
 import math
+import pickle
 import warnings
 
 import gymnasium as gym
@@ -135,6 +137,50 @@ def test_observations_stay_in_their_spaces_over_random_rollouts() -> None:
                     break
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("rendered", [False, True], ids=["no-image", "rendered"])
+def test_a_copied_or_unpickled_env_continues_the_episode_bit_for_bit(rendered: bool) -> None:
+    """``copy.deepcopy`` and ``pickle`` of an env mid-episode (with or without its renderers made)
+    give envs that go on as the original does: the same observations, F/T readings and protective stop."""
+    cfg = EnvConfig(ft_noise=FTNoise(force_std=0.1), observe_image=rendered)
+    env = PegInHoleEnv(cfg, render_mode="rgb_array" if rendered else None)
+    env.reset(seed=0, options={"peg_offset": (0.015, 0.01)})  # lands on the surface beside the hole
+    for _ in range(3):
+        env.step(DOWN)
+    env.render()  # both renderers made before the copies (rendered)
+    copies = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    envs = [env, *copies]
+    try:
+        for _ in range(40):
+            steps = [e.step(DOWN) for e in envs]
+            _assert_same([steps[0]], [steps[1]])
+            _assert_same([steps[0]], [steps[2]])
+            if steps[0][2]:
+                break
+        assert all(s[4]["outcome"] == "force_abort" for s in steps)  # the copies' stop tripped too
+        for c in copies:  # the outside view too (None without a render mode)
+            np.testing.assert_array_equal(c.render(), env.render())
+    finally:
+        for e in envs:
+            e.close()
+
+
+def test_a_vector_env_runs_the_single_env_episodes_of_consecutive_seeds() -> None:
+    """``gym.make_vec``: sub-env i of ``reset(seed=s)`` starts the episode a single env starts with seed s + i."""
+    vec = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync", observe_image=False)
+    single = gym.make(ENV_ID, observe_image=False)
+    try:
+        obs, info = vec.reset(seed=5, options={"hole": "random"})
+        for i in range(2):
+            o, inf = single.reset(seed=5 + i, options={"hole": "random"})
+            for k in o:
+                np.testing.assert_array_equal(obs[k][i], o[k])
+            np.testing.assert_array_equal(info["hole_position"][i], inf["hole_position"])
+        assert not np.array_equal(obs["ee"][0], obs["ee"][1])
+    finally:
+        vec.close()
+        single.close()
 
 
 # ------------------------------------------------------------------ reset

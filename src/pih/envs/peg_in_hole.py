@@ -48,6 +48,13 @@ phase from the state: ``approach`` before the first touch, ``align`` after it, `
 inside the hole; the expert reports its own phase with each action).
 
 Reward: 1 on the step that completes a full insertion, else 0 (the study uses outcomes).
+
+After ``terminated``: a further step keeps ``terminated``, the outcome and a reward of 0, but the
+physics runs on (after a ``force_abort`` nothing holds the robot back); call ``reset``. A vector
+env's automatic reset (Gymnasium's autoreset) calls ``reset()`` without options, so from its
+second episode on the hole is ``fixed`` whatever the first reset asked for: for random holes in
+a vector env, reset it yourself with the options. ``copy.deepcopy`` and ``pickle`` give an env
+that continues the episode bit for bit (its renderers are made again on the first frame).
 """
 
 from __future__ import annotations
@@ -532,6 +539,20 @@ class PegInHoleEnv(gym.Env):
         if self._outside is None:
             self._outside = outside_camera(self.model, self.config.video_size)
         return self._outside.render(self.data)
+
+    def __getstate__(self) -> dict:
+        """What ``copy.deepcopy`` and ``pickle`` keep: everything but the renderers (an OpenGL
+        context belongs to its process and thread; a copy makes its own on its first frame) and
+        the window history's views into ``data.history`` (a copy would read the frozen readings
+        of its last period: no contact, no protective stop)."""
+        state = dict(self.__dict__)
+        state.update(_wrist=None, _outside=None, _history=None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """Restore a copy: it continues the episode as the original would, bit for bit."""
+        self.__dict__.update(state)
+        self._history = PeriodHistory(self.model, self.data)
 
     def close(self) -> None:
         """Release the renderers and close the env."""
