@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 import pih.train as train_mod
 from pih.cli import main
 from pih.errors import PihError
 from pih.evaluate import CheckpointSource, EvalSettings, evaluate
-from pih.policies.chunking import ChunkedPolicy, ChunkSpec, ensemble_weights, make_executor
+from pih.policies.chunking import CHUNK_EXECUTIONS, ChunkedPolicy, ChunkSpec, ensemble_weights, make_executor
 from pih.policies.controllers import build_net
 from pih.policies.losses import windows
 from pih.policies.policy import Policy
@@ -112,6 +114,46 @@ def test_the_default_execution_is_ensembling_spread_as_acts_over_ten_steps() -> 
     assert spec.execution == "ensemble"
     w = ensemble_weights(10, spec.decay)
     assert w[0] / w[-1] == pytest.approx(math.exp(0.9)) and np.all(np.diff(w) < 0)
+
+
+PROPERTY = settings(max_examples=40, deadline=None, derandomize=True, database=None)
+
+
+@PROPERTY
+@given(st.integers(1, 12), st.floats(allow_nan=False, allow_infinity=False))
+@example(3, -1e308)
+def test_ensemble_weights_are_finite_normalised_and_ordered_for_any_finite_decay(count: int, decay: float) -> None:
+    """Any finite M gives weights >= 0 summing to 1, falling from the oldest when M > 0, rising when
+    M < 0, equal when M = 0 (the example: M = -1e308 overflowed to inf - inf, NaN weights)."""
+    w = ensemble_weights(count, decay)
+    assert w.shape == (count,) and np.isfinite(w).all() and (w >= 0).all() and w.sum() == pytest.approx(1.0)
+    steps = np.diff(w)
+    assert (steps <= 0).all() if decay > 0 else (steps >= 0).all() if decay < 0 else np.allclose(w, 1 / count)
+
+
+@PROPERTY
+@given(st.integers(1, 4), st.sampled_from(CHUNK_EXECUTIONS),
+       st.lists(st.sets(st.integers(0, 3), min_size=1), max_size=12))
+def test_an_episode_acts_the_same_whichever_episodes_share_its_batch(size: int, execution: str,
+                                                                     batches: list[set[int]]) -> None:
+    """The executors keep their state by episode index: the actions of an episode are those it gets
+    running alone, however the running episodes are batched, ordered and interleaved."""
+    spec = ChunkSpec(size, execution, -0.3)
+    shared, steps = make_executor(spec), {e: 0 for e in range(4)}
+    got: dict[int, list[np.ndarray]] = {e: [] for e in range(4)}
+    for e in range(4):
+        shared.reset(e)
+    for t, batch in enumerate(batches):
+        order = sorted(batch, reverse=t % 2 == 1)
+        actions = shared.act(order, lambda rows: np.stack([_chunk(order[r], steps[order[r]], size) for r in rows]))
+        for row, e in enumerate(order):
+            got[e].append(actions[row])
+            steps[e] += 1
+    for e, actions in got.items():
+        alone = make_executor(spec)
+        alone.reset(e)
+        for t, action in enumerate(actions):
+            np.testing.assert_array_equal(alone.act([e], lambda rows: _chunk(e, t, size)[None]), action[None])
 
 
 def test_a_chunk_of_one_is_executed_as_predicted() -> None:

@@ -11,6 +11,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import pih  # noqa: F401  (registers the env)
 from pih.data.demos import content_hash, load_split, open_demos, run_expert_episode
@@ -101,6 +103,22 @@ def test_split_sizes_are_60_20_20() -> None:
     assert sum(split_sizes(7)) == 7
     # train and valid rounded to the nearest (not truncated), test the rest
     assert split_sizes(9) == (5, 2, 2) and split_sizes(7) == (4, 1, 2) and split_sizes(4) == (2, 1, 1)
+
+
+PROPERTY = settings(max_examples=40, deadline=None, derandomize=True, database=None)
+
+
+@PROPERTY
+@given(st.sets(st.integers(0, 10_000), max_size=80), st.integers(0, 2**63 - 1))
+def test_any_demos_under_any_seed_split_60_20_20_disjoint_and_covering(indices: set[int], seed: int) -> None:
+    """Whatever the successful demos and the seed: the three masks partition them, train and valid
+    are within half a demo of 60 % and 20 %, and the same names in another order split alike."""
+    names = [demo_name(i) for i in indices]
+    masks = split_demos(names, seed)
+    assert sorted(sum(masks.values(), []), key=demo_index) == sorted(names, key=demo_index)
+    n = len(names)
+    assert abs(len(masks["train"]) - 0.6 * n) <= 0.5 and abs(len(masks["valid"]) - 0.2 * n) <= 0.5
+    assert masks == split_demos(names[::-1] + names[:2], seed)
 
 
 def test_split_partitions_deterministically() -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pih.study.failures import FAILURE_MODES, FailureThresholds, count_modes, failure_mode
 
@@ -172,6 +174,26 @@ def test_a_peg_that_entered_before_it_first_touched_is_judged_inside_the_hole() 
         e = _episode("force_abort", 15, contact_from=12, depth=depth, lateral=[5.0] * 11 + [lateral] * 5, force=force,
                      stop=True)
         assert failure_mode(e) == mode, lateral
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@given(st.integers(1, 10), st.sampled_from(["partial", "touch", "force_abort", "no_contact"]),
+       st.sampled_from([None, False, True]), st.data())
+def test_any_failed_trace_gets_one_documented_class(steps: int, outcome: str, stop: bool | None,
+                                                    data: st.DataObject) -> None:
+    """Whatever a failed episode's trace holds (any lengths in mm, forces in N, contacts; the stop
+    flag present or not), failure_mode returns one of FAILURE_MODES and never raises."""
+    def column(values: st.SearchStrategy) -> list:
+        return data.draw(st.lists(values, min_size=steps, max_size=steps))
+
+    mm = st.floats(-50.0, 50.0)
+    trace = {"contact": column(st.integers(0, 1)), "depth": column(mm), "lateral_error": column(st.floats(0.0, 50.0)),
+             "contact_force": column(st.floats(0.0, 200.0)), "tip": column(st.tuples(mm, mm, mm)),
+             "setpoint": column(st.tuples(mm, mm, mm))}
+    episode = {"episode": 0, "outcome": outcome, "trace": trace}
+    if stop is not None:
+        episode["protective_stop"] = stop
+    assert failure_mode(episode) in FAILURE_MODES
 
 
 def test_real_push_against_the_wall_after_a_clean_entry_is_jammed() -> None:

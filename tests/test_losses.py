@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pih.errors import PihError
 from pih.policies.controllers import build_net
@@ -110,6 +112,20 @@ def test_windows_mask_steps_past_the_episode_end() -> None:
     assert mask.tolist() == [[True, True, True], [True, True, False], [True, False, False],
                              [True, False, False], [True, True, False], [True, False, False]]
     assert index[mask].tolist() == [0, 1, 2, 1, 2, 2, 3, 4, 5, 5]
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
+@given(st.lists(st.integers(1, 9), min_size=1, max_size=6), st.integers(1, 12))
+def test_windows_never_cross_an_episode_boundary(lengths: list[int], horizon: int) -> None:
+    """Any episode lengths, any K: sample i at step s of an episode of T steps targets i + k exactly
+    when s + k < T, and every masked entry points at i itself (never into the next episode)."""
+    index, mask = windows(torch.tensor(lengths), horizon)
+    steps = [s for length in lengths for s in range(length)]
+    remaining = [length - s for length in lengths for s in range(length)]
+    assert index.shape == mask.shape == (len(steps), horizon)
+    for i, left in enumerate(remaining):
+        assert mask[i].tolist() == [k < left for k in range(horizon)]
+        assert index[i].tolist() == [i + k if k < left else i for k in range(horizon)]
 
 
 def test_gradients_reach_the_controller_through_the_frozen_eef() -> None:

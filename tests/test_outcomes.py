@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pih  # noqa: F401  (first: picks the headless GL backend before MuJoCo loads; registers the env)
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pih.envs.outcomes import (
     OUTCOMES, PAPER_GRADES, EpisodeProgress, Outcome, OutcomeThresholds, classify, is_terminal, paper_grade,
@@ -122,6 +124,27 @@ def test_full_depth_in_the_window_that_trips_the_stop_is_full() -> None:
 
 
 # ------------------------------------------------------------------ the paper's grades
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@given(st.lists(st.tuples(st.floats(-0.005, 0.02), st.floats(0.0, 80.0), st.booleans()), max_size=25))
+def test_the_first_terminal_event_decides_any_sequence_of_windows(windows: list[tuple[float, float, bool]]) -> None:
+    """Folding any windows (end depth m, mean force N, contact): the outcome is the first window's
+    whose depth so far reaches full_depth (full, even if it also trips the stop) or whose force
+    passes force_limit (force_abort); nothing after it counts; with neither, where the peg got."""
+    progress = EpisodeProgress()
+    for depth, force, contact in windows:
+        progress = progress.update(depth, force, contact, T)
+    deepest, touched, want = 0.0, False, None
+    for depth, force, contact in windows:
+        deepest, touched = max(deepest, depth), touched or contact
+        if deepest >= T.full_depth or force > T.force_limit:
+            want = Outcome.FULL if deepest >= T.full_depth else Outcome.FORCE_ABORT
+            break
+    if want is None:
+        want = Outcome.PARTIAL if deepest > T.entry_depth else Outcome.TOUCH if touched else Outcome.NO_CONTACT
+    assert classify(progress, T) is want
+    assert (progress.max_depth, progress.touched) == (deepest, touched)
+
+
 def test_paper_grades_are_the_papers_classes() -> None:
     assert PAPER_GRADES == ("full", "partial", "touch", "no_contact")
 

@@ -4,9 +4,13 @@ test and the verdicts (pih.study.stats), and the paper's questions built on them
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from pih.study import stats
 from pih.study.questions import Question, Side, answer, confounder_questions, paper_questions
@@ -158,6 +162,64 @@ def test_bootstrap_is_reproducible() -> None:
 def test_bad_outcome_arrays_raise(a: np.ndarray, b: np.ndarray, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         stats.paired_effect(a, b, resamples=10)
+
+
+PROPERTY = settings(max_examples=40, deadline=None, derandomize=True, database=None)
+_cells = st.tuples(st.integers(1, 3), st.integers(1, 4), st.integers(1, 8)).flatmap(
+    lambda shape: st.tuples(*[hnp.arrays(np.int8, shape, elements=st.integers(0, 1))] * 2))
+
+
+def _exact_bounds(a: np.ndarray, b: np.ndarray, resamples: int) -> tuple[Fraction, Fraction]:
+    """The documented two-way bootstrap in exact rationals (the same stream): its 2.5 and 97.5 percentiles."""
+    a, b = (x.reshape((-1, *x.shape[-2:])) for x in (a, b))
+    _, s, n = a.shape
+    rng = np.random.default_rng(stats.BOOTSTRAP_SEED)
+    seeds, conditions = rng.integers(0, s, size=(resamples, s)), rng.integers(0, n, size=(resamples, n))
+    diff = [[Fraction(int((a[:, j, i] - b[:, j, i]).sum()), len(a)) for i in range(n)] for j in range(s)]
+    by_seed = [sum(row) / n for row in diff]
+    by_condition = [sum(diff[j][i] for j in range(s)) / s for i in range(n)]
+    overall = sum(by_seed) / s
+    means = sorted(sum(by_seed[j] for j in seeds[r]) / s + sum(by_condition[i] for i in conditions[r]) / n - overall
+                   for r in range(resamples))
+
+    def percentile(q: float) -> Fraction:  # numpy's linear interpolation between order statistics
+        at = Fraction(q) / 100 * (resamples - 1)
+        k = math.floor(at)
+        return means[k] + (at - k) * (means[min(k + 1, resamples - 1)] - means[k])
+
+    return percentile(2.5), percentile(97.5)
+
+
+@PROPERTY
+@given(_cells)
+@example((np.zeros((1, 4, 11), np.int8), (np.eye(4, 11, dtype=np.int8) * (np.arange(4) < 3)[:, None])[None]))
+def test_the_verdict_reads_the_sign_of_the_exact_interval(ab: tuple[np.ndarray, np.ndarray]) -> None:
+    """The verdict is the one the bootstrap's exact interval gives: an edge that is 0 is 0, not a
+    rounding a few ulp off it (the example: an upper edge of exactly 0 read as ``contradicted``)."""
+    a, b = ab
+    low, high = _exact_bounds(a, b, 200)
+    e = stats.paired_effect(a, b, resamples=200)
+    want = "supported" if low > 0 else "contradicted" if high < 0 else "undecided"
+    assert stats.verdict(e, +1) == want
+    assert (e.low == 0) == (low == 0) and (e.high == 0) == (high == 0)
+
+
+@PROPERTY
+@given(_cells)
+@example((np.ones((1, 2, 2), np.int8), np.array([[[1, 0], [0, 0]]], np.int8)))
+def test_swapping_the_sides_mirrors_the_effect_and_the_interval_stays_within_100_points(
+        ab: tuple[np.ndarray, np.ndarray]) -> None:
+    """``b - a`` is ``a - b`` mirrored (effect, interval, discordant counts, verdict of the opposite
+    claim); a difference of two rates lies within -100 to +100 points and so does its interval (the
+    example: two seeds by two conditions, 75 points, whose additive resamples reach 125)."""
+    a, b = ab
+    e, m = stats.paired_effect(a, b, resamples=200), stats.paired_effect(b, a, resamples=200)
+    assert e.effect == -m.effect and (e.a_only, e.b_only) == (m.b_only, m.a_only) and e.p_exact == m.p_exact
+    assert (e.low, e.high) == pytest.approx((-m.high, -m.low), abs=1e-9)
+    assert -100.0 <= e.low <= e.high <= 100.0
+    assert stats.verdict(e, +1) == stats.verdict(m, -1) and stats.verdict(e, -1) == stats.verdict(m, +1)
+    if (a == b).all():
+        assert (e.effect, e.low, e.high) == (0.0, 0.0, 0.0)
 
 
 def test_mcnemar_exact_matches_the_binomial_tail() -> None:

@@ -90,8 +90,10 @@ class ChunkSpec:
 def ensemble_weights(count: int, decay: float) -> np.ndarray:
     """ACT's weights (count,) float64, oldest prediction first: ``exp(-decay * i)`` normalised to
     sum 1 (computed relative to the largest exponent, so any finite decay stays finite)."""
-    exponent = -float(decay) * np.arange(count, dtype=np.float64)
-    w = np.exp(exponent - exponent.max())
+    steps = np.arange(count, dtype=np.float64)
+    with np.errstate(over="ignore"):  # an exponent past -1.8e308 is -inf: a weight of exactly 0
+        exponent = -float(decay) * (steps if decay >= 0 else steps - (count - 1))  # <= 0, the largest exactly 0
+    w = np.exp(exponent)
     return w / w.sum()
 
 

@@ -19,10 +19,12 @@ condition, not S independent ones. Resample the training seeds with replacement 
 them, the initial conditions with replacement; a resample's mean difference is the mean of the
 drawn seeds' mean differences plus the mean of the drawn conditions' mean differences (over every
 seed and pair), less the overall mean; the 2.5 and 97.5 percentiles of :data:`RESAMPLES` such
-means. Resampling whole seeds puts the seed-to-seed variation of training in the interval (with one
-seed it reduces to a bootstrap over initial conditions); resampling an initial condition for all
-seeds and pairs at once keeps both its correlation across seeds and the one between the pairs of a
-pooled comparison. The resampling stream is seeded, so a report is reproducible.
+means, kept within the possible -100 to +100 points (a resample of few seeds and conditions can
+add up past them). Resampling whole seeds puts the seed-to-seed variation of training in the
+interval (with one seed it reduces to a bootstrap over initial conditions); resampling an initial
+condition for all seeds and pairs at once keeps both its correlation across seeds and the one
+between the pairs of a pooled comparison. The resampling stream is seeded, so a report is
+reproducible.
 
 Exact test beside it: McNemar's exact test (:func:`mcnemar_exact`) on the discordant (seed,
 initial condition, pair) cells, a two-sided binomial test with p = 1/2; it treats cells as
@@ -124,14 +126,16 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES,
     """
     a, b = _as_pairs(a, b)
     diff = (a - b).mean(axis=0)  # (S, N): the pairs' mean difference in each cell
-    _, s, n = a.shape
+    pairs, s, n = a.shape
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, s, size=(resamples, s))
     conditions = rng.integers(0, n, size=(resamples, n))  # one draw for every seed: they share the conditions
     by_seed, by_condition = diff.mean(axis=1), diff.mean(axis=0)
     seed_shift = by_seed - by_seed.mean()  # exactly 0 with one seed: the conditions' bootstrap alone, bit for bit
     means = by_condition[conditions].mean(axis=1) + seed_shift[seeds].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
+    # each mean is a multiple of 1 / (P N S^2); one a few ulp off 0 is 0, so the verdict reads its true sign
+    means[np.abs(means) < 0.5 / (pairs * n * s * s)] = 0.0
+    low, high = np.clip(np.percentile(means, [2.5, 97.5]), -1.0, 1.0)  # a difference of two rates: within +-100
     return 100.0 * float(diff.mean()), 100.0 * float(low), 100.0 * float(high)
 
 
