@@ -326,8 +326,10 @@ def read_checkpoint_config(run_dir: Path) -> dict:
 def recorded_seed(train_config: Any) -> int | None:
     """``train_config["seed"]`` of a checkpoint's (or an exported file's) recorded training settings
     as an int; None where there is none."""
+    from pih.errors import is_integer
+
     seed = train_config.get("seed") if isinstance(train_config, Mapping) else None
-    return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
+    return int(seed) if is_integer(seed) else None
 
 
 def _spec(config: Mapping[str, Any]) -> dict:

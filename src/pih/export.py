@@ -41,7 +41,7 @@ import numpy as np
 
 from pih.errors import PihError
 from pih.policies.chunking import ChunkSpec
-from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec, image_array, low_dim_array
+from pih.policies.registry import ACTION_DIM, LOW_DIM_KEYS, ControllerSpec, observation_array
 
 if TYPE_CHECKING:
     import onnxruntime as ort
@@ -376,11 +376,8 @@ class OnnxPolicy:
     def _run(self, arrays: dict[str, np.ndarray], batch: int) -> np.ndarray:
         feed = {}
         for key, arr in arrays.items():
-            arr = image_array(arr) if key == "image" else low_dim_array(key, arr)
-            want = (batch, *(self._image_shape if key == "image" else (LOW_DIM_KEYS[key],)))
-            if arr.shape != want:
-                raise ValueError(f"observation {key} has shape {arr.shape}, expected {want}")
-            feed[key] = arr
+            feed[key] = observation_array(key, arr, (batch, *(self._image_shape if key == "image"
+                                                              else (LOW_DIM_KEYS[key],))))
         return self._session.run(None, feed)[0]
 
 

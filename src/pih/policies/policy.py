@@ -25,7 +25,7 @@ from pih.policies.chunking import ChunkSpec
 from pih.policies.controllers import ControllerNet, ControllerSpec, LOW_DIM_KEYS, PolicyModule
 from pih.policies.conditioning import check_conditioning
 from pih.policies.encoders import ImageEncoder
-from pih.policies.registry import image_array, low_dim_array
+from pih.policies.registry import observation_array
 
 RUN_FORMAT = "pih-run"
 RUN_FORMAT_VERSION = 1
@@ -176,9 +176,7 @@ def _to_tensors(obs: Mapping[str, np.ndarray], spec: ControllerSpec,
     out = []
     for key, dtype in (("image", np.uint8), ("ft", np.float32), ("ee", np.float32)):
         if key in spec.keys:
-            arr = image_array(obs[key]) if key == "image" else low_dim_array(key, obs[key])
-            if arr.shape != (batch, *shapes[key]):
-                raise ValueError(f"observation {key} has shape {arr.shape}, expected {(batch, *shapes[key])}")
+            arr = observation_array(key, obs[key], (batch, *shapes[key]))
         else:
             arr = np.zeros((batch, *shapes[key]), dtype=dtype)
         out.append(torch.from_numpy(arr))

@@ -50,6 +50,15 @@ def low_dim_array(key: str, value: object) -> np.ndarray:
     return arr
 
 
+def observation_array(key: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """Observation ``key`` of a batch as a policy feeds it to its network: :func:`image_array` or
+    :func:`low_dim_array`, then ``ValueError`` unless its shape is ``shape`` (batch first)."""
+    arr = image_array(value) if key == "image" else low_dim_array(key, value)
+    if arr.shape != tuple(shape):
+        raise ValueError(f"observation {key} has shape {arr.shape}, expected {tuple(shape)}")
+    return arr
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """One row of the controller table.

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from pih.envs.outcomes import OUTCOMES
-from pih.errors import PihError
+from pih.errors import PihError, is_integer
 from pih.io import read_json
 from pih.study import stats
 
@@ -90,7 +90,7 @@ def eval_record(doc: Any, path: Path) -> EvalRecord:
         raise PihError(f"{path}: episode {unknown['episode']} has outcome {unknown['outcome']!r}, not one of "
                        f"{', '.join(OUTCOMES)}")
     seed = doc.get("training_seed")
-    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+    if seed is not None and not is_integer(seed):
         raise PihError(f"{path}: training_seed {seed!r} is not an integer")
     return EvalRecord(Path(path), str(doc.get("policy", "?")), episodes, seed)
 
